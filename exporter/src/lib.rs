@@ -1,0 +1,14 @@
+//! econgrasp exporter: synthetic GraspNet-style data, dense and economic labels, the
+//! GraspNet-1Billion layout, evaluation with the GraspNet AP protocol, and model export.
+
+pub mod dataset;
+pub mod dense;
+pub mod economic;
+pub mod eval;
+pub mod graspnet;
+pub mod init;
+pub mod labels;
+pub mod mesh;
+pub mod scene;
+pub mod show;
+pub mod synth;

@@ -1,0 +1,47 @@
+//! `exporter`: data, labels, evaluation and model files for econgrasp.
+
+use clap::{Parser, Subcommand};
+use econgrasp_exporter::{dataset, eval, graspnet, init, show, synth};
+
+#[derive(Parser)]
+#[command(
+    name = "exporter",
+    version,
+    about = "EconomicGrasp data, labels, evaluation and model export"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Write a randomly initialised model file (preset paper or edge).
+    Init(init::Args),
+    /// Build synthetic GraspNet-style scenes with dense and economic labels.
+    Synth(synth::Args),
+    /// Report the bytes of dense and economic labels of a dataset.
+    Labels(dataset::LabelsArgs),
+    /// Draw a frame's depth, segmentation and label graspness to a PNG.
+    Show(show::Args),
+    /// Convert a GraspNet-1Billion folder's labels into economic labels.
+    Graspnet(graspnet::Args),
+    /// Evaluate a model (or a baseline) with the GraspNet AP protocol.
+    Eval(eval::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.cmd {
+        Cmd::Init(a) => init::run(a),
+        Cmd::Synth(a) => synth::run(a),
+        Cmd::Labels(a) => dataset::run_labels(a),
+        Cmd::Show(a) => show::run(a),
+        Cmd::Graspnet(a) => graspnet::run(a),
+        Cmd::Eval(a) => eval::run(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(2);
+    }
+}

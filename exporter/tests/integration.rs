@@ -1,0 +1,1 @@
+//! Integration tests of the exporter (one binary). Each section is a module.

@@ -1,0 +1,85 @@
+//! Small dense building blocks shared by the backbone and the heads: a dense layer (1×1 conv or
+//! linear, BatchNorm already folded in), ReLU and LayerNorm. All operate on caller-owned buffers.
+
+use crate::kernels::{PackedMatrix, Weights};
+
+/// A dense layer `y = x · W + b` over rows (points, seeds, tokens), `W` is `[cin, cout]`.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    pub w: PackedMatrix,
+    pub b: Vec<f32>,
+}
+
+impl Dense {
+    pub fn new(cin: usize, cout: usize, w: &Weights, b: Vec<f32>) -> Self {
+        assert_eq!(b.len(), cout);
+        Dense {
+            w: PackedMatrix::from_weights(cin, cout, w),
+            b,
+        }
+    }
+    pub fn cin(&self) -> usize {
+        self.w.cin()
+    }
+    pub fn cout(&self) -> usize {
+        self.w.cout()
+    }
+
+    /// `y[rows, cout] = x[rows, cin] · W + b`, then ReLU when `relu`.
+    pub fn forward(&self, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
+        let n = self.cout();
+        self.w.matmul(x, rows, y, false);
+        for row in y[..rows * n].chunks_exact_mut(n) {
+            for (v, &b) in row.iter_mut().zip(&self.b) {
+                *v += b;
+                if relu && *v < 0.0 {
+                    *v = 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// In-place ReLU.
+pub fn relu(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = v.max(0.0));
+}
+
+/// LayerNorm over the last dimension `d` of each row, in place (eps 1e-5, like PyTorch).
+pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
+    for row in x.chunks_exact_mut(d) {
+        let mean = row.iter().sum::<f32>() / d as f32;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let inv = 1.0 / (var + 1e-5).sqrt();
+        for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
+            *v = (*v - mean) * inv * g + b;
+        }
+    }
+}
+
+/// Folds an eval-mode BatchNorm into the preceding layer, whose weight has `cout` as its last
+/// (fastest) dimension: `w' = w·γ/√(σ²+ε)`, returns `b' = β − μ·γ/√(σ²+ε)` (+ the layer's own
+/// bias scaled, if it had one). Computed in f64 so folding adds no visible error.
+pub fn fold_batch_norm(
+    w: &mut [f32],
+    bias: Option<&[f32]>,
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+) -> Vec<f32> {
+    let cout = gamma.len();
+    let scale: Vec<f64> = (0..cout)
+        .map(|o| gamma[o] as f64 / (var[o] as f64 + eps).sqrt())
+        .collect();
+    for (i, v) in w.iter_mut().enumerate() {
+        *v = (*v as f64 * scale[i % cout]) as f32;
+    }
+    (0..cout)
+        .map(|o| {
+            let b0 = bias.map_or(0.0, |b| b[o] as f64);
+            ((b0 - mean[o] as f64) * scale[o] + beta[o] as f64) as f32
+        })
+        .collect()
+}

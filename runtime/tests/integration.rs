@@ -1,0 +1,1 @@
+//! Integration tests of the runtime (one binary). Each section is a module.
