@@ -1,1 +1,822 @@
-//! (to be written)
+//! The heads after the backbone, as EconomicGrasp's `models/modules_economicgrasp.py` computes
+//! them in eval mode (spec/economicgrasp.md §2):
+//!
+//! - graspable head (`GraspableNet`): objectness logits (2) and graspness per feature row;
+//! - view head (`ViewNet`): `res = ReLU(conv1 f)`, 300 view scores `conv2 res`, argmax view,
+//!   `R_view = R(-view, 0)`, then `f + res`;
+//! - cylinder grouping (`Cylinder_Grouping_Global_Interaction`): 16 seeds per seed →
+//!   SharedMLP → concat the absolute seed xyz → attention over the 16 → SharedMLP → max over 16;
+//! - interactive grasp head (`Grasp_Head_Local_Interaction`): four part tokens (angle, depth,
+//!   width, score) → attention over the 4 → angle 13 / depth 5 / width 1 / score 6 outputs.
+//!
+//! Activations are row-major `[rows, channels]` (the reference is channel-major). Every dense layer
+//! is an [`nn::Dense`], so the kernel behind [`crate::kernels::PackedMatrix`] serves all of them.
+//! Two rewrites change the arithmetic order only:
+//! - the first grouping layer sees `[local_xyz(3), feature(F)]` of a neighbour; its feature part
+//!   depends only on the neighbour, so it is computed once per seed (`M·F·C` instead of
+//!   `16·M·F·C`) and gathered, and only the 3 xyz columns run per grouped sample;
+//! - the four token convolutions run as one layer whose output row is the `[4, token_dim]` tokens.
+//!
+//! All buffers live in [`HeadsWorkspace`], allocated once; the run functions do not allocate.
+
+use std::time::{Duration, Instant};
+
+use crate::cylinder::Cylinder;
+use crate::kernels::Weights;
+use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
+use crate::nn::{layer_norm, Dense};
+use crate::views;
+
+/// Why a head run was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum HeadsError {
+    #[error("{what}: {got} rows exceed the workspace capacity of {capacity}")]
+    Capacity {
+        what: &'static str,
+        got: usize,
+        capacity: usize,
+    },
+    #[error("{what}: expected {expected} values, got {got}")]
+    Shape {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+}
+
+/// Named stages of [`Heads::run_seeds`], in order, for [`HeadsWorkspace::timings`].
+pub const STAGES: [&str; 8] = [
+    "view",
+    "cylinder_query",
+    "group_mlps",
+    "attn16",
+    "group_mlps2_maxpool",
+    "tokens",
+    "attn4",
+    "outputs",
+];
+
+/// Single-head self-attention block (`AttentionModule`, eval mode):
+/// `y = LayerNorm(x + o(softmax(q kᵀ / √d) v))` with `q, k, v = Linear(x)`; no FFN.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    pub q: Dense,
+    pub k: Dense,
+    pub v: Dense,
+    pub o: Dense,
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+/// Caller-owned buffers of one [`Attention::forward`], each at least `rows × d`, and `len²` scores.
+pub struct AttnScratch<'a> {
+    pub q: &'a mut [f32],
+    pub k: &'a mut [f32],
+    pub v: &'a mut [f32],
+    pub scores: &'a mut [f32],
+}
+
+impl Attention {
+    fn load(
+        cfg: &ArchConfig,
+        src: &mut dyn WeightSource,
+        prefix: &str,
+    ) -> Result<Self, FormatError> {
+        let lin = |src: &mut dyn WeightSource, i: usize| {
+            load_dense(cfg, src, &format!("{prefix}.msa.linears.{i}"))
+        };
+        let (q, k, v, o) = (lin(src, 0)?, lin(src, 1)?, lin(src, 2)?, lin(src, 3)?);
+        let (gamma, beta) = load_layer_norm(cfg, src, &format!("{prefix}.norm1"))?;
+        Ok(Attention {
+            q,
+            k,
+            v,
+            o,
+            gamma,
+            beta,
+        })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.q.cin()
+    }
+
+    /// `x` holds `groups` sequences of `len` rows of width `d`; attention runs within each
+    /// sequence; the result goes to `y` (`groups·len × d`).
+    pub fn forward(&self, x: &[f32], groups: usize, len: usize, s: AttnScratch<'_>, y: &mut [f32]) {
+        let d = self.dim();
+        let rows = groups * len;
+        self.q.forward(x, rows, s.q, false);
+        self.k.forward(x, rows, s.k, false);
+        self.v.forward(x, rows, s.v, false);
+        let scale = (d as f32).sqrt();
+        let scores = &mut s.scores[..len];
+        for g in 0..groups {
+            let base = g * len * d;
+            let kg = &s.k[base..base + len * d];
+            let vg = &s.v[base..base + len * d];
+            for i in 0..len {
+                let qi = &mut s.q[base + i * d..base + (i + 1) * d];
+                for (sc, kj) in scores.iter_mut().zip(kg.chunks_exact(d)) {
+                    *sc = dot(qi, kj) / scale;
+                }
+                softmax(scores);
+                // Row i of q is not needed again: it receives the context row A_i · v.
+                qi.fill(0.0);
+                for (&a, vj) in scores.iter().zip(vg.chunks_exact(d)) {
+                    for (c, &vv) in qi.iter_mut().zip(vj) {
+                        *c += a * vv;
+                    }
+                }
+            }
+        }
+        self.o.forward(s.q, rows, y, false);
+        for (yv, &xv) in y[..rows * d].iter_mut().zip(x) {
+            *yv += xv;
+        }
+        layer_norm(&mut y[..rows * d], d, &self.gamma, &self.beta);
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn softmax(x: &mut [f32]) {
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - m).exp();
+        sum += *v;
+    }
+    x.iter_mut().for_each(|v| *v /= sum);
+}
+
+/// Index of the largest value, the first one on ties (like `torch.max(dim)`).
+pub fn argmax(x: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in x.iter().enumerate() {
+        if v > x[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Every layer after the backbone, weights packed.
+#[derive(Debug, Clone)]
+pub struct Heads {
+    cfg: ArchConfig,
+    cylinder: Cylinder,
+    pub graspable: Dense,
+    pub view_conv1: Dense,
+    pub view_conv2: Dense,
+    /// `cy_group.mlps.layer0` split: rows 0..3 (local xyz, no bias) and rows 3.. (feature, bias).
+    pub group0_xyz: Dense,
+    pub group0_feat: Dense,
+    pub group1: Dense,
+    pub attn16: Attention,
+    pub group2_0: Dense,
+    pub group2_1: Dense,
+    /// The four `conv_*_feature` layers side by side: output row = tokens angle, depth, width, score.
+    pub tokens: Dense,
+    pub attn4: Attention,
+    /// Output convolutions, one per token in token order: angle, depth, width, score.
+    pub outputs: [Dense; 4],
+}
+
+const TOKENS: [&str; 4] = ["angle", "depth", "width", "score"];
+
+impl Heads {
+    /// Requests every non-backbone layer of `model_format::arch::layers(cfg)` by name.
+    pub fn new(cfg: &ArchConfig, src: &mut dyn WeightSource) -> Result<Heads, FormatError> {
+        let f = cfg.feat_dim;
+        let g0 = cfg.group_mlp[0];
+        let spec0 = layer_spec(cfg, "cy_group.mlps.layer0");
+        let (w0, b0) = load_checked(src, &spec0)?;
+        let (w_xyz, w_feat) = split_rows(&w0, 3, g0);
+        let mut tok_w = Vec::new();
+        let mut tok_b = Vec::new();
+        for part in TOKENS {
+            let spec = layer_spec(cfg, &format!("grasp_head.conv_{part}_feature"));
+            let (w, b) = load_checked(src, &spec)?;
+            tok_w.push((w, spec.cout));
+            tok_b.extend(b);
+        }
+        let tok_cin = cfg.group_mlp2[1];
+        let outputs = [
+            load_dense(cfg, src, "grasp_head.conv_angle")?,
+            load_dense(cfg, src, "grasp_head.conv_depth")?,
+            load_dense(cfg, src, "grasp_head.conv_width")?,
+            load_dense(cfg, src, "grasp_head.conv_score")?,
+        ];
+        Ok(Heads {
+            cfg: cfg.clone(),
+            cylinder: Cylinder::from_arch(cfg),
+            graspable: load_dense(cfg, src, "graspable.conv_graspable")?,
+            view_conv1: load_dense(cfg, src, "view.conv1")?,
+            view_conv2: load_dense(cfg, src, "view.conv2")?,
+            group0_xyz: Dense::new(3, g0, &w_xyz, vec![0.0; g0]),
+            group0_feat: Dense::new(f, g0, &w_feat, b0),
+            group1: load_dense(cfg, src, "cy_group.mlps.layer1")?,
+            attn16: Attention::load(cfg, src, "cy_group.local_interaction_module")?,
+            group2_0: load_dense(cfg, src, "cy_group.mlps2.layer0")?,
+            group2_1: load_dense(cfg, src, "cy_group.mlps2.layer1")?,
+            tokens: Dense::new(
+                tok_cin,
+                4 * cfg.token_dim,
+                &concat_cols(&tok_w, tok_cin),
+                tok_b,
+            ),
+            attn4: Attention::load(cfg, src, "grasp_head.global_interaction_module")?,
+            outputs,
+        })
+    }
+
+    pub fn arch(&self) -> &ArchConfig {
+        &self.cfg
+    }
+
+    /// Graspable head over `rows` feature rows (`[rows, feat_dim]`, e.g. one per voxel, since the
+    /// points of a voxel share its feature): `ws.graspable` gets `[obj0, obj1, graspness]` per row.
+    pub fn graspable(
+        &self,
+        ws: &mut HeadsWorkspace,
+        feat: &[f32],
+        rows: usize,
+    ) -> Result<(), HeadsError> {
+        check_capacity("graspable rows", rows, ws.max_points)?;
+        check_len("graspable features", rows * self.cfg.feat_dim, feat.len())?;
+        self.graspable.forward(feat, rows, &mut ws.graspable, false);
+        ws.graspable_rows = rows;
+        Ok(())
+    }
+
+    /// Seed mask of row `i` of the last [`Self::graspable`] run:
+    /// `argmax(objectness) == 1 && graspness > graspness_threshold`.
+    pub fn is_graspable(&self, ws: &HeadsWorkspace, i: usize) -> bool {
+        let r = &ws.graspable[i * 3..i * 3 + 3];
+        r[1] > r[0] && r[2] > self.cfg.graspness_threshold
+    }
+
+    /// Everything from the seeds to the grasp head outputs; `seed_feat` is `[M, feat_dim]`.
+    pub fn run_seeds(
+        &self,
+        ws: &mut HeadsWorkspace,
+        seed_xyz: &[[f32; 3]],
+        seed_feat: &[f32],
+    ) -> Result<(), HeadsError> {
+        let cfg = &self.cfg;
+        let m = seed_xyz.len();
+        let (f, nv, ns) = (cfg.feat_dim, cfg.num_views, cfg.cylinder_samples);
+        let (g0, g1, d) = (cfg.group_mlp[0], cfg.group_mlp[1], cfg.attn16_dim());
+        let (p0, p1, t) = (cfg.group_mlp2[0], cfg.group_mlp2[1], cfg.token_dim);
+        let rows = m * ns;
+        check_capacity("seeds", m, ws.max_seeds)?;
+        check_len("seed features", m * f, seed_feat.len())?;
+        ws.seeds = m;
+        let mut clock = Instant::now();
+        let mut lap = |ws: &mut HeadsWorkspace, stage: usize| {
+            let now = Instant::now();
+            ws.timings[stage] = (STAGES[stage], now - clock);
+            clock = now;
+        };
+
+        // View head: residual features, view scores, argmax view and its rotation (angle 0).
+        self.view_conv1
+            .forward(seed_feat, m, &mut ws.features, true);
+        self.view_conv2
+            .forward(&ws.features, m, &mut ws.view_score, false);
+        for i in 0..m {
+            let v = argmax(&ws.view_score[i * nv..(i + 1) * nv]);
+            ws.view[i] = v as u32;
+            ws.view_rot[i] = views::view_rotation(v, 0.0);
+        }
+        for (r, &x) in ws.features[..m * f].iter_mut().zip(seed_feat) {
+            *r += x;
+        }
+        lap(ws, 0);
+
+        // Cylinder grouping among the seeds, local coordinates in each seed's gripper frame.
+        let (idx, rot) = (&mut ws.cylinder_idx[..rows], &ws.view_rot[..m]);
+        self.cylinder.query(seed_xyz, seed_xyz, rot, idx);
+        self.cylinder
+            .local_xyz(seed_xyz, seed_xyz, rot, idx, &mut ws.local_xyz[..rows * 3]);
+        lap(ws, 1);
+
+        // SharedMLP 1: layer0 = gathered per-seed feature part + per-sample xyz part, ReLU.
+        self.group0_feat
+            .forward(&ws.features, m, &mut ws.feat_proj, false);
+        self.group0_xyz
+            .forward(&ws.local_xyz, rows, &mut ws.hidden, false);
+        for (h, &k) in ws.hidden[..rows * g0]
+            .chunks_exact_mut(g0)
+            .zip(&ws.cylinder_idx[..rows])
+        {
+            let fp = &ws.feat_proj[k as usize * g0..(k as usize + 1) * g0];
+            for (hv, &fv) in h.iter_mut().zip(fp) {
+                *hv = (*hv + fv).max(0.0);
+            }
+        }
+        // Layer1 goes through the (still free) q scratch, then into `grouped` next to the seed xyz.
+        self.group1.forward(&ws.hidden, rows, &mut ws.q, true);
+        for (r, (gr, mr)) in ws.grouped[..rows * d]
+            .chunks_exact_mut(d)
+            .zip(ws.q.chunks_exact(g1))
+            .enumerate()
+        {
+            gr[..g1].copy_from_slice(mr);
+            gr[g1..].copy_from_slice(&seed_xyz[r / ns]);
+        }
+        lap(ws, 2);
+
+        // Attention over the 16 samples of each seed.
+        let scratch = AttnScratch {
+            q: &mut ws.q,
+            k: &mut ws.k,
+            v: &mut ws.v,
+            scores: &mut ws.scores,
+        };
+        self.attn16
+            .forward(&ws.grouped, m, ns, scratch, &mut ws.attn16);
+        lap(ws, 3);
+
+        // SharedMLP 2, then max over the samples (layer1 in chunks of seeds to bound memory).
+        self.group2_0
+            .forward(&ws.attn16, rows, &mut ws.hidden, true);
+        let chunk = ws.pool_chunk.len() / (ns * p1);
+        for s0 in (0..m).step_by(chunk) {
+            let n = chunk.min(m - s0);
+            let h = &ws.hidden[s0 * ns * p0..(s0 + n) * ns * p0];
+            self.group2_1.forward(h, n * ns, &mut ws.pool_chunk, true);
+            for (j, samples) in ws.pool_chunk[..n * ns * p1]
+                .chunks_exact(ns * p1)
+                .enumerate()
+            {
+                let out = &mut ws.vp_features[(s0 + j) * p1..(s0 + j + 1) * p1];
+                out.copy_from_slice(&samples[..p1]);
+                for sample in samples.chunks_exact(p1).skip(1) {
+                    for (o, &v) in out.iter_mut().zip(sample) {
+                        *o = o.max(v);
+                    }
+                }
+            }
+        }
+        lap(ws, 4);
+
+        // Four part tokens per seed (no activation): rows of [m·4, t].
+        self.tokens
+            .forward(&ws.vp_features, m, &mut ws.tokens, false);
+        lap(ws, 5);
+        let scratch = AttnScratch {
+            q: &mut ws.q,
+            k: &mut ws.k,
+            v: &mut ws.v,
+            scores: &mut ws.scores,
+        };
+        self.attn4
+            .forward(&ws.tokens, m, 4, scratch, &mut ws.tokens_attn);
+        lap(ws, 6);
+
+        // Output convolution of each token.
+        for (p, conv) in self.outputs.iter().enumerate() {
+            for (dst, src) in ws.token_rows[..m * t]
+                .chunks_exact_mut(t)
+                .zip(ws.tokens_attn.chunks_exact(4 * t))
+            {
+                dst.copy_from_slice(&src[p * t..(p + 1) * t]);
+            }
+            let out = match p {
+                0 => &mut ws.angle,
+                1 => &mut ws.depth,
+                2 => &mut ws.width,
+                _ => &mut ws.score,
+            };
+            conv.forward(&ws.token_rows, m, out, false);
+        }
+        lap(ws, 7);
+        Ok(())
+    }
+}
+
+/// Seeds per chunk of the second SharedMLP's last layer.
+const POOL_CHUNK_SEEDS: usize = 64;
+
+/// Every buffer of the heads, allocated once for `max_points` graspable rows and
+/// `cfg.num_seeds` seeds. Public fields hold the last run's results (first `seeds` rows valid).
+pub struct HeadsWorkspace {
+    max_points: usize,
+    max_seeds: usize,
+    graspable_rows: usize,
+    seeds: usize,
+    /// `[max_points, 3]`: objectness logits 0, 1 and graspness.
+    pub graspable: Vec<f32>,
+    /// `[M, 300]` view scores.
+    pub view_score: Vec<f32>,
+    /// `[M]` chosen view (argmax).
+    pub view: Vec<u32>,
+    /// `[M]` view rotation `R(-view, 0)`, row-major.
+    pub view_rot: Vec<[f32; 9]>,
+    /// `[M, F]` seed features plus ReLU(view.conv1) (ReLU(conv1) alone until the view head ends).
+    pub features: Vec<f32>,
+    /// `[M, g0]` feature part of the first grouping layer (with its bias), per seed.
+    pub feat_proj: Vec<f32>,
+    /// `[M, ns]` cylinder neighbours (indices into the seeds).
+    pub cylinder_idx: Vec<u32>,
+    /// `[M, ns, 3]` neighbours in the seed's gripper frame, divided by the radius.
+    pub local_xyz: Vec<f32>,
+    /// `[M·ns, max(g0, p0)]` hidden layer of either SharedMLP (the second overwrites the first).
+    pub hidden: Vec<f32>,
+    /// `[M, ns, d]`: first SharedMLP output (columns `..g1`) and the absolute seed xyz.
+    pub grouped: Vec<f32>,
+    /// `[M, ns, d]` output of the 16-point attention.
+    pub attn16: Vec<f32>,
+    /// `[M, p1]` after the second SharedMLP and the max over samples.
+    pub vp_features: Vec<f32>,
+    /// `[M, 4, t]` part tokens, before and after their attention.
+    pub tokens: Vec<f32>,
+    pub tokens_attn: Vec<f32>,
+    /// Logits `[M, 13]`, `[M, 5]`, width `[M, 1]`, score logits `[M, 6]`.
+    pub angle: Vec<f32>,
+    pub depth: Vec<f32>,
+    pub width: Vec<f32>,
+    pub score: Vec<f32>,
+    /// Elapsed time per stage of the last [`Heads::run_seeds`], in [`STAGES`] order.
+    pub timings: [(&'static str, Duration); STAGES.len()],
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    scores: Vec<f32>,
+    pool_chunk: Vec<f32>,
+    token_rows: Vec<f32>,
+}
+
+impl HeadsWorkspace {
+    pub fn new(cfg: &ArchConfig, max_points: usize) -> Self {
+        let m = cfg.num_seeds;
+        let ns = cfg.cylinder_samples;
+        let rows = m * ns;
+        let d = cfg.attn16_dim();
+        let t = cfg.token_dim;
+        let g1 = cfg.group_mlp[1];
+        let att = (rows * d).max(m * 4 * t).max(rows * g1);
+        let z = |n: usize| vec![0f32; n];
+        HeadsWorkspace {
+            max_points,
+            max_seeds: m,
+            graspable_rows: 0,
+            seeds: 0,
+            graspable: z(max_points * 3),
+            view_score: z(m * cfg.num_views),
+            view: vec![0; m],
+            view_rot: vec![[0.0; 9]; m],
+            features: z(m * cfg.feat_dim),
+            feat_proj: z(m * cfg.group_mlp[0]),
+            cylinder_idx: vec![0; rows],
+            local_xyz: z(rows * 3),
+            hidden: z(rows * cfg.group_mlp[0].max(cfg.group_mlp2[0])),
+            grouped: z(rows * d),
+            attn16: z(rows * d),
+            vp_features: z(m * cfg.group_mlp2[1]),
+            tokens: z(m * 4 * t),
+            tokens_attn: z(m * 4 * t),
+            angle: z(m * cfg.angle_classes()),
+            depth: z(m * cfg.depth_classes()),
+            width: z(m),
+            score: z(m * cfg.num_score_classes),
+            timings: STAGES.map(|s| (s, Duration::ZERO)),
+            q: z(att),
+            k: z(att),
+            v: z(att),
+            scores: z(ns.max(4)),
+            pool_chunk: z(POOL_CHUNK_SEEDS * ns * cfg.group_mlp2[1]),
+            token_rows: z(m * t),
+        }
+    }
+
+    /// Seeds of the last [`Heads::run_seeds`].
+    pub fn seeds(&self) -> usize {
+        self.seeds
+    }
+
+    #[cfg(test)]
+    pub(crate) fn set_seeds_for_test(&mut self, m: usize) {
+        self.seeds = m;
+    }
+
+    /// Rows of the last [`Heads::graspable`] run.
+    pub fn graspable_rows(&self) -> usize {
+        self.graspable_rows
+    }
+
+    /// Total time of the last [`Heads::run_seeds`].
+    pub fn total_time(&self) -> Duration {
+        self.timings.iter().map(|t| t.1).sum()
+    }
+}
+
+fn check_capacity(what: &'static str, got: usize, capacity: usize) -> Result<(), HeadsError> {
+    if got > capacity {
+        return Err(HeadsError::Capacity {
+            what,
+            got,
+            capacity,
+        });
+    }
+    Ok(())
+}
+
+fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), HeadsError> {
+    if expected != got {
+        return Err(HeadsError::Shape {
+            what,
+            expected,
+            got,
+        });
+    }
+    Ok(())
+}
+
+/// Requests a layer and checks its weight and bias sizes against the spec.
+fn load_checked(
+    src: &mut dyn WeightSource,
+    spec: &crate::model_format::LayerSpec,
+) -> Result<(Weights, Vec<f32>), FormatError> {
+    let (w, b) = src.layer(spec)?;
+    let want = spec.weight_shape().iter().product::<usize>();
+    let bad = |reason: String| FormatError::Tensor {
+        name: spec.name.clone(),
+        reason,
+    };
+    match (&w, spec.kind) {
+        (Weights::F32(v), _) if v.len() != want => {
+            return Err(bad(format!(
+                "weight has {} values, expected {want}",
+                v.len()
+            )))
+        }
+        (Weights::I8 { .. }, LayerKind::LayerNorm) => {
+            return Err(bad("LayerNorm weight must be f32".into()))
+        }
+        (Weights::I8 { q, scale }, _) if q.len() != want || scale.len() != spec.cout => {
+            return Err(bad(format!(
+                "int8 weight has {} values and {} scales, expected {want} and {}",
+                q.len(),
+                scale.len(),
+                spec.cout
+            )))
+        }
+        _ => {}
+    }
+    if b.len() != spec.cout {
+        return Err(bad(format!(
+            "bias has {} values, expected {}",
+            b.len(),
+            spec.cout
+        )));
+    }
+    Ok((w, b))
+}
+
+fn load_dense(
+    cfg: &ArchConfig,
+    src: &mut dyn WeightSource,
+    name: &str,
+) -> Result<Dense, FormatError> {
+    let spec = layer_spec(cfg, name);
+    let (w, b) = load_checked(src, &spec)?;
+    Ok(Dense::new(spec.cin, spec.cout, &w, b))
+}
+
+fn load_layer_norm(
+    cfg: &ArchConfig,
+    src: &mut dyn WeightSource,
+    name: &str,
+) -> Result<(Vec<f32>, Vec<f32>), FormatError> {
+    let spec = layer_spec(cfg, name);
+    match load_checked(src, &spec)? {
+        (Weights::F32(g), b) => Ok((g, b)),
+        _ => unreachable!("load_checked refuses int8 LayerNorm weights"),
+    }
+}
+
+/// Splits a row-major `[cin, cout]` matrix into rows `..at` and `at..`.
+fn split_rows(w: &Weights, at: usize, cout: usize) -> (Weights, Weights) {
+    match w {
+        Weights::F32(v) => (
+            Weights::F32(v[..at * cout].to_vec()),
+            Weights::F32(v[at * cout..].to_vec()),
+        ),
+        Weights::I8 { q, scale } => (
+            Weights::I8 {
+                q: q[..at * cout].to_vec(),
+                scale: scale.clone(),
+            },
+            Weights::I8 {
+                q: q[at * cout..].to_vec(),
+                scale: scale.clone(),
+            },
+        ),
+    }
+}
+
+/// Places `[cin, cout_i]` matrices side by side into one `[cin, Σ cout_i]` matrix (int8 only when
+/// all are int8; otherwise dequantised to f32).
+fn concat_cols(parts: &[(Weights, usize)], cin: usize) -> Weights {
+    let all_i8 = parts.iter().all(|(w, _)| matches!(w, Weights::I8 { .. }));
+    if all_i8 {
+        let mut q = Vec::new();
+        let mut scale = Vec::new();
+        for i in 0..cin {
+            for (w, c) in parts {
+                if let Weights::I8 { q: qw, .. } = w {
+                    q.extend_from_slice(&qw[i * c..(i + 1) * c]);
+                }
+            }
+        }
+        for (w, _) in parts {
+            if let Weights::I8 { scale: s, .. } = w {
+                scale.extend_from_slice(s);
+            }
+        }
+        return Weights::I8 { q, scale };
+    }
+    let mut out = Vec::new();
+    for i in 0..cin {
+        for (w, c) in parts {
+            match w {
+                Weights::F32(v) => out.extend_from_slice(&v[i * c..(i + 1) * c]),
+                Weights::I8 { q, scale } => out.extend(
+                    q[i * c..(i + 1) * c]
+                        .iter()
+                        .zip(scale)
+                        .map(|(&x, &s)| x as f32 * s),
+                ),
+            }
+        }
+    }
+    Weights::F32(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model_format::LayerSpec;
+
+    /// Deterministic pseudo-random weights for every layer.
+    pub(crate) struct Hashed(pub u64);
+    impl WeightSource for Hashed {
+        fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
+            self.0 += 1;
+            let n: usize = spec.weight_shape().iter().product();
+            let u = crate::golden::uniform(self.0, n + spec.cout);
+            let s = if spec.kind == LayerKind::LayerNorm {
+                0.05
+            } else {
+                1.0 / (spec.cin as f64).sqrt()
+            };
+            let off = if spec.kind == LayerKind::LayerNorm {
+                1.0
+            } else {
+                0.0
+            };
+            let w = u[..n].iter().map(|&v| (off + 1.7 * s * v) as f32).collect();
+            let b = u[n..].iter().map(|&v| (0.1 * v) as f32).collect();
+            Ok((Weights::F32(w), b))
+        }
+    }
+
+    fn naive_linear(x: &[f32], d: &Dense) -> Vec<f32> {
+        let (cin, cout) = (d.cin(), d.cout());
+        // Recover W from unit rows.
+        let mut w = vec![0f32; cin * cout];
+        let mut e = vec![0f32; cin];
+        let mut y = vec![0f32; cout];
+        for i in 0..cin {
+            e.fill(0.0);
+            e[i] = 1.0;
+            d.forward(&e, 1, &mut y, false);
+            for o in 0..cout {
+                w[i * cout + o] = y[o] - d.b[o];
+            }
+        }
+        x.chunks_exact(cin)
+            .flat_map(|r| {
+                (0..cout)
+                    .map(|o| d.b[o] + (0..cin).map(|i| r[i] * w[i * cout + o]).sum::<f32>())
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn attention_matches_a_naive_implementation() {
+        let cfg = ArchConfig::edge();
+        let a =
+            Attention::load(&cfg, &mut Hashed(7), "grasp_head.global_interaction_module").unwrap();
+        let (d, groups, len) = (a.dim(), 3, 4);
+        let x: Vec<f32> = crate::golden::uniform(99, groups * len * d)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let n = groups * len * d;
+        let (mut q, mut k, mut v, mut sc, mut y) = (
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0.0; len],
+            vec![0.0; n],
+        );
+        let s = AttnScratch {
+            q: &mut q,
+            k: &mut k,
+            v: &mut v,
+            scores: &mut sc,
+        };
+        a.forward(&x, groups, len, s, &mut y);
+
+        let (qn, kn, vn) = (
+            naive_linear(&x, &a.q),
+            naive_linear(&x, &a.k),
+            naive_linear(&x, &a.v),
+        );
+        let mut ctx = vec![0f32; n];
+        for g in 0..groups {
+            for i in 0..len {
+                let r = |m: &[f32], j: usize| m[(g * len + j) * d..(g * len + j + 1) * d].to_vec();
+                let logits: Vec<f64> = (0..len)
+                    .map(|j| {
+                        let (qi, kj) = (r(&qn, i), r(&kn, j));
+                        (0..d).map(|c| qi[c] as f64 * kj[c] as f64).sum::<f64>() / (d as f64).sqrt()
+                    })
+                    .collect();
+                let mx = logits.iter().cloned().fold(f64::MIN, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - mx).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for j in 0..len {
+                    let vj = r(&vn, j);
+                    for c in 0..d {
+                        ctx[(g * len + i) * d + c] += (e[j] / z * vj[c] as f64) as f32;
+                    }
+                }
+            }
+        }
+        let mut want = naive_linear(&ctx, &a.o);
+        for (w, &xv) in want.iter_mut().zip(&x) {
+            *w += xv;
+        }
+        for row in want.chunks_exact_mut(d) {
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = ((*v as f64 - mean) / (var + 1e-5).sqrt() * a.gamma[c] as f64
+                    + a.beta[c] as f64) as f32;
+            }
+        }
+        let err = y
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(err < 1e-4, "max error {err}");
+    }
+
+    #[test]
+    fn argmax_takes_the_first_maximum() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0, 2.0]), 1);
+        assert_eq!(argmax(&[5.0]), 0);
+    }
+
+    #[test]
+    fn edge_heads_run_and_refuse_too_many_seeds() {
+        let cfg = ArchConfig::edge();
+        let heads = Heads::new(&cfg, &mut Hashed(1)).unwrap();
+        let mut ws = HeadsWorkspace::new(&cfg, 100);
+        let m = 50;
+        let xyz: Vec<[f32; 3]> = crate::golden::uniform(3, m * 3)
+            .chunks_exact(3)
+            // Spread out, so each cylinder holds few seeds (the centre among them).
+            .map(|c| {
+                [
+                    0.3 * c[0] as f32,
+                    0.3 * c[1] as f32,
+                    0.5 + 0.3 * c[2] as f32,
+                ]
+            })
+            .collect();
+        let feat: Vec<f32> = crate::golden::uniform(4, m * cfg.feat_dim)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        heads.run_seeds(&mut ws, &xyz, &feat).unwrap();
+        assert_eq!(ws.seeds(), m);
+        assert!(ws.score[..m * 6].iter().all(|v| v.is_finite()));
+        assert!(ws.cylinder_idx[..m * 16]
+            .chunks_exact(16)
+            .enumerate()
+            .all(|(i, s)| s.contains(&(i as u32))));
+        let too_many = vec![[0.0; 3]; cfg.num_seeds + 1];
+        let f2 = vec![0.0; too_many.len() * cfg.feat_dim];
+        assert!(heads.run_seeds(&mut ws, &too_many, &f2).is_err());
+    }
+}
