@@ -1,1 +1,511 @@
-//! (to be written)
+//! The sparse voxel UNet of EconomicGrasp (`TDUnet`, MinkUNet14D-style; spec §1.2), with
+//! MinkowskiEngine's semantics and BatchNorm folded into every convolution:
+//!
+//! ```text
+//! stem   relu(conv k5)                                     stride 1
+//! enc i  relu(conv k2 s2) → BasicBlock          i = 1..4   strides 2, 4, 8, 16
+//! dec i  relu(convtr k2 s2) → cat(·, skip) → BasicBlock    strides 8, 4, 2, 1 (blocks 5..8)
+//! final  1×1 with bias, no ReLU
+//! ```
+//! BasicBlock: `relu(conv2(relu(conv1 x)) + ds(x))`, `ds` a 1×1 when the width changes, else the
+//! identity. The skips are the stem and blocks 1..3; `cat` puts the decoder output first.
+//!
+//! [`BackboneWorkspace`] owns every buffer (sized by the voxel capacity) and the per-frame
+//! [`CoordHierarchy`]; [`Backbone::forward`] allocates nothing.
+
+use std::time::{Duration, Instant};
+
+use crate::kernel_map::{CoordHierarchy, KernelMap};
+use crate::kernels::Weights;
+use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerSpec, WeightSource};
+use crate::nn::Dense;
+use crate::sparse_conv::{add_relu, SparseConv};
+use crate::voxel::VoxelError;
+
+/// Coordinate levels: strides 1, 2, 4, 8, 16.
+const LEVELS: usize = 5;
+
+/// Stage names, in forward order; [`BackboneWorkspace::stage`] takes these.
+pub const STAGES: [&str; 10] = [
+    "stem", "block1", "block2", "block3", "block4", "block5", "block6", "block7", "block8", "final",
+];
+/// Coordinate level of each stage.
+const STAGE_LEVEL: [usize; 10] = [0, 1, 2, 3, 4, 3, 2, 1, 0, 0];
+
+/// Timed parts of a forward pass, in order ([`BackboneWorkspace::timings`]).
+pub const TIMED: [&str; 11] = [
+    "kernel maps",
+    "stem s1",
+    "enc s2",
+    "enc s4",
+    "enc s8",
+    "enc s16",
+    "dec s8",
+    "dec s4",
+    "dec s2",
+    "dec s1",
+    "final",
+];
+
+/// `relu(conv2(relu(conv1 x)) + ds(x))`, all at one coordinate set.
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: SparseConv,
+    conv2: SparseConv,
+    ds: Option<Dense>,
+}
+
+impl BasicBlock {
+    fn load(cfg: &ArchConfig, src: &mut dyn WeightSource, name: &str) -> Result<Self, FormatError> {
+        let prefix = format!("backbone.{name}.0");
+        let ds_name = format!("{prefix}.downsample");
+        let has_ds = crate::model_format::layers(cfg)
+            .iter()
+            .any(|l| l.name == ds_name);
+        Ok(BasicBlock {
+            conv1: sparse(cfg, src, &format!("{prefix}.conv1"))?,
+            conv2: sparse(cfg, src, &format!("{prefix}.conv2"))?,
+            ds: if has_ds {
+                Some(dense(cfg, src, &ds_name)?)
+            } else {
+                None
+            },
+        })
+    }
+
+    /// `out[n, cout] = block(x[n, cin])`; `tmp` and `res` hold `n·cout` floats.
+    #[allow(clippy::too_many_arguments)]
+    fn forward(
+        &self,
+        map: &KernelMap,
+        x: &[f32],
+        n: usize,
+        out: &mut [f32],
+        tmp: &mut [f32],
+        res: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        let c = self.conv2.cout();
+        self.conv1.forward(map, x, tmp, n, true, scratch);
+        self.conv2.forward(map, tmp, out, n, false, scratch);
+        match &self.ds {
+            Some(ds) => {
+                ds.forward(x, n, res, false);
+                add_relu(&mut out[..n * c], &res[..n * c]);
+            }
+            None => add_relu(&mut out[..n * c], &x[..n * c]),
+        }
+    }
+}
+
+fn request(
+    cfg: &ArchConfig,
+    src: &mut dyn WeightSource,
+    name: &str,
+) -> Result<(LayerSpec, Weights, Vec<f32>), FormatError> {
+    let spec = layer_spec(cfg, name);
+    let (w, b) = src.layer(&spec)?;
+    Ok((spec, w, b))
+}
+
+fn sparse(
+    cfg: &ArchConfig,
+    src: &mut dyn WeightSource,
+    name: &str,
+) -> Result<SparseConv, FormatError> {
+    let (spec, w, b) = request(cfg, src, name)?;
+    SparseConv::new(&spec, &w, b)
+}
+
+fn dense(cfg: &ArchConfig, src: &mut dyn WeightSource, name: &str) -> Result<Dense, FormatError> {
+    let (spec, w, b) = request(cfg, src, name)?;
+    let n = spec.cin * spec.cout;
+    let ok = match &w {
+        Weights::F32(v) => v.len() == n,
+        Weights::I8 { q, scale } => q.len() == n && scale.len() == spec.cout,
+    };
+    if !ok {
+        return Err(FormatError::Tensor {
+            name: format!("{name}.weight"),
+            reason: format!("expected {}×{} values", spec.cin, spec.cout),
+        });
+    }
+    if b.len() != spec.cout {
+        return Err(FormatError::Tensor {
+            name: format!("{name}.bias"),
+            reason: format!("expected {} values, got {}", spec.cout, b.len()),
+        });
+    }
+    Ok(Dense::new(spec.cin, spec.cout, &w, b))
+}
+
+fn four<T: std::fmt::Debug>(v: Vec<T>) -> [T; 4] {
+    v.try_into().expect("four layers")
+}
+
+/// The backbone's layers, loaded once.
+#[derive(Debug, Clone)]
+pub struct Backbone {
+    stem_kernel: usize,
+    /// Width of each stage (checked against the workspace's).
+    widths: [usize; 10],
+    stem: SparseConv,
+    /// conv1p1s2 … conv4p8s2.
+    down: [SparseConv; 4],
+    /// block1 … block4.
+    enc: [BasicBlock; 4],
+    /// convtr4p16s2 … convtr7p2s2.
+    up: [SparseConv; 4],
+    /// block5 … block8.
+    dec: [BasicBlock; 4],
+    final_: Dense,
+}
+
+impl Backbone {
+    /// Requests every `backbone.*` layer of `cfg` from `src` (names as in `model_format::layers`).
+    pub fn new(cfg: &ArchConfig, src: &mut dyn WeightSource) -> Result<Backbone, FormatError> {
+        let stem = sparse(cfg, src, "backbone.conv0p1s1")?;
+        let d = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
+        let u = ["convtr4p16s2", "convtr5p8s2", "convtr6p4s2", "convtr7p2s2"];
+        let mut down = Vec::with_capacity(4);
+        let mut enc = Vec::with_capacity(4);
+        for (i, name) in d.iter().enumerate() {
+            down.push(sparse(cfg, src, &format!("backbone.{name}"))?);
+            enc.push(BasicBlock::load(cfg, src, &format!("block{}", i + 1))?);
+        }
+        let mut up = Vec::with_capacity(4);
+        let mut dec = Vec::with_capacity(4);
+        for (i, name) in u.iter().enumerate() {
+            up.push(sparse(cfg, src, &format!("backbone.{name}"))?);
+            dec.push(BasicBlock::load(cfg, src, &format!("block{}", i + 5))?);
+        }
+        let final_ = dense(cfg, src, "backbone.final")?;
+        Ok(Backbone {
+            stem_kernel: cfg.stem_kernel,
+            widths: stage_widths(cfg),
+            stem,
+            down: four(down),
+            enc: four(enc),
+            up: four(up),
+            dec: four(dec),
+            final_,
+        })
+    }
+
+    /// Output feature width.
+    pub fn feat_dim(&self) -> usize {
+        self.final_.cout()
+    }
+
+    /// Features `[n, feat_dim]` of the unique input voxels `coords`, rows in the input order.
+    pub fn forward<'w>(
+        &self,
+        ws: &'w mut BackboneWorkspace,
+        coords: &[[i32; 3]],
+    ) -> Result<&'w [f32], VoxelError> {
+        assert_eq!(
+            ws.widths, self.widths,
+            "workspace built for another configuration"
+        );
+        let t0 = Instant::now();
+        ws.input.clear();
+        ws.n_input = 0;
+        ws.maps.build(coords)?;
+        ws.input.extend_from_slice(coords);
+        ws.n_input = coords.len();
+        let mut clock = Clock { last: t0, i: 0 };
+        clock.lap(&mut ws.timings);
+
+        let BackboneWorkspace {
+            maps,
+            stages,
+            t_down,
+            t_up,
+            cat,
+            tmp,
+            res,
+            final_in,
+            scratch,
+            timings,
+            ..
+        } = ws;
+        let n = |l: usize| maps.level(l).len();
+
+        // Stem.
+        let ones = &mut t_down[..n(0) * self.stem.cin()];
+        ones.fill(1.0);
+        let stem_map = maps.submanifold(0, self.stem_kernel);
+        self.stem
+            .forward(stem_map, ones, &mut stages[0], n(0), true, scratch);
+        clock.lap(timings);
+
+        // Encoder: stage i + 1 = block(i+1)(relu(down_i(stage i))).
+        for i in 0..4 {
+            let (prev, rest) = stages.split_at_mut(i + 1);
+            self.down[i].forward(maps.down(i), &prev[i], t_down, n(i + 1), true, scratch);
+            let map = maps.submanifold(i + 1, 3);
+            self.enc[i].forward(map, t_down, n(i + 1), &mut rest[0], tmp, res, scratch);
+            clock.lap(timings);
+        }
+
+        // Decoder: stage 5 + i at level 3 − i = block(cat(relu(up_i(stage 4 + i)), skip)).
+        for i in 0..4 {
+            let lf = 3 - i;
+            let (prev, rest) = stages.split_at_mut(5 + i);
+            let up = &self.up[i];
+            up.forward_transposed(maps.down(lf), &prev[4 + i], t_up, n(lf), true, scratch);
+            // Skip of level lf: the stem (level 0) or block lf.
+            let skip = &prev[lf];
+            let w = self.dec[i].conv1.cin();
+            let (cu, cs) = (up.cout(), w - up.cout());
+            for r in 0..n(lf) {
+                cat[r * w..r * w + cu].copy_from_slice(&t_up[r * cu..(r + 1) * cu]);
+                cat[r * w + cu..(r + 1) * w].copy_from_slice(&skip[r * cs..(r + 1) * cs]);
+            }
+            let map = maps.submanifold(lf, 3);
+            self.dec[i].forward(map, cat, n(lf), &mut rest[0], tmp, res, scratch);
+            clock.lap(timings);
+        }
+
+        // Final 1×1, written in the input's row order.
+        let (body, fin) = stages.split_at_mut(9);
+        let b8 = &body[8];
+        let x = match maps.perm() {
+            None => &b8[..],
+            Some(perm) => {
+                let c = self.final_.cin();
+                for (r, &i) in perm.iter().enumerate() {
+                    let i = i as usize;
+                    final_in[i * c..(i + 1) * c].copy_from_slice(&b8[r * c..(r + 1) * c]);
+                }
+                &final_in[..]
+            }
+        };
+        self.final_.forward(x, n(0), &mut fin[0], false);
+        clock.lap(timings);
+        Ok(&ws.stages[9][..ws.n_input * self.feat_dim()])
+    }
+}
+
+struct Clock {
+    last: Instant,
+    i: usize,
+}
+
+impl Clock {
+    fn lap(&mut self, t: &mut [(&'static str, Duration); TIMED.len()]) {
+        let now = Instant::now();
+        t[self.i].1 = now - self.last;
+        self.last = now;
+        self.i += 1;
+    }
+}
+
+fn stage_widths(cfg: &ArchConfig) -> [usize; 10] {
+    let p = cfg.planes;
+    [
+        cfg.init_dim,
+        p[0],
+        p[1],
+        p[2],
+        p[3],
+        p[4],
+        p[5],
+        p[6],
+        p[7],
+        cfg.feat_dim,
+    ]
+}
+
+/// Every buffer of a backbone forward pass, allocated once for `max_voxels` input voxels.
+#[derive(Debug)]
+pub struct BackboneWorkspace {
+    maps: CoordHierarchy,
+    /// Output of each of [`STAGES`], `max_voxels × width` floats.
+    stages: [Vec<f32>; 10],
+    widths: [usize; 10],
+    t_down: Vec<f32>,
+    t_up: Vec<f32>,
+    cat: Vec<f32>,
+    tmp: Vec<f32>,
+    res: Vec<f32>,
+    final_in: Vec<f32>,
+    scratch: Vec<f32>,
+    input: Vec<[i32; 3]>,
+    n_input: usize,
+    timings: [(&'static str, Duration); TIMED.len()],
+}
+
+impl BackboneWorkspace {
+    pub fn new(cfg: &ArchConfig, max_voxels: usize) -> Self {
+        let p = cfg.planes;
+        let i0 = cfg.init_dim;
+        let widths = stage_widths(cfg);
+        let skips = [p[2], p[1], p[0], i0];
+        let max_cat = (0..4).map(|i| p[4 + i] + skips[i]).max().unwrap();
+        let max_plane = *p.iter().max().unwrap();
+        let max_ch = max_cat.max(max_plane).max(i0).max(cfg.in_channels);
+        // Zeroed allocations: pages not touched by a frame are never committed.
+        let buf = |c: usize| vec![0f32; max_voxels * c];
+        let mut subm = vec![(0, cfg.stem_kernel)];
+        subm.extend((0..LEVELS).map(|l| (l, 3)));
+        BackboneWorkspace {
+            maps: CoordHierarchy::new(LEVELS, max_voxels, &subm),
+            stages: widths.map(buf),
+            widths,
+            t_down: buf(max_plane.max(i0).max(cfg.in_channels)),
+            t_up: buf(max_plane),
+            cat: buf(max_cat),
+            tmp: buf(max_plane),
+            res: buf(max_plane),
+            final_in: buf(p[7]),
+            // Largest cin + cout of any layer, times the conv chunk.
+            scratch: vec![0f32; crate::sparse_conv::scratch_floats(max_ch, max_ch)],
+            input: Vec::with_capacity(max_voxels),
+            n_input: 0,
+            timings: TIMED.map(|t| (t, Duration::ZERO)),
+        }
+    }
+
+    /// Coordinates (input-voxel units) and features `[n, width]` of stage `name` of the last
+    /// frame (one of [`STAGES`]). Rows are in the backbone's order (coordinate-key order), except
+    /// `final`, which is in the input order.
+    pub fn stage(&self, name: &str) -> Option<(&[[i32; 3]], &[f32])> {
+        let s = STAGES.iter().position(|&s| s == name)?;
+        let coords = if s == 9 {
+            &self.input[..self.n_input]
+        } else {
+            self.maps.level(STAGE_LEVEL[s]).coords()
+        };
+        Some((coords, &self.stages[s][..coords.len() * self.widths[s]]))
+    }
+
+    /// Elapsed time of each part of the last forward pass (names in [`TIMED`]).
+    pub fn timings(&self) -> &[(&'static str, Duration)] {
+        &self.timings
+    }
+
+    /// The coordinate sets and kernel maps of the last frame.
+    pub fn maps(&self) -> &CoordHierarchy {
+        &self.maps
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model_format::{layers, LayerKind};
+    use std::collections::HashMap;
+
+    /// Random weights for any layer, recording the names asked for.
+    struct RandomSource {
+        asked: Vec<String>,
+    }
+    impl WeightSource for RandomSource {
+        fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
+            self.asked.push(spec.name.clone());
+            let n: usize = spec.weight_shape().iter().product();
+            let t = self.asked.len() as u64;
+            let fan = (spec.kvol() * spec.cin) as f64;
+            let w = crate::golden::uniform(t, n)
+                .iter()
+                .map(|u| (u * (3.0 / fan).sqrt()) as f32)
+                .collect();
+            let b = crate::golden::uniform(t + 500, spec.cout)
+                .iter()
+                .map(|u| (0.1 * u) as f32)
+                .collect();
+            Ok((Weights::F32(w), b))
+        }
+    }
+
+    fn model(cfg: &ArchConfig) -> Backbone {
+        let mut src = RandomSource { asked: vec![] };
+        let b = Backbone::new(cfg, &mut src).unwrap();
+        let mut want: Vec<String> = layers(cfg)
+            .into_iter()
+            .filter(|l| l.name.starts_with("backbone."))
+            .map(|l| l.name)
+            .collect();
+        want.sort();
+        src.asked.sort();
+        assert_eq!(src.asked, want);
+        b
+    }
+
+    #[test]
+    fn requests_every_backbone_layer_and_runs_both_presets() {
+        for cfg in [ArchConfig::paper(), ArchConfig::edge()] {
+            let b = model(&cfg);
+            let mut ws = BackboneWorkspace::new(&cfg, 300);
+            let coords = crate::kernel_map::tests::random_coords(200, 8, 3);
+            let y = b.forward(&mut ws, &coords).unwrap().to_vec();
+            assert_eq!(y.len(), 200 * cfg.feat_dim);
+            assert!(y.iter().all(|v| v.is_finite()));
+            assert!(y.iter().any(|&v| v != 0.0));
+            assert_eq!(ws.timings().len(), TIMED.len());
+            for s in STAGES {
+                let (c, f) = ws.stage(s).unwrap();
+                assert!(!c.is_empty() && f.iter().all(|v| v.is_finite()), "{s}");
+            }
+        }
+    }
+
+    #[test]
+    fn output_follows_input_order_and_is_repeatable() {
+        let cfg = ArchConfig::edge();
+        let b = model(&cfg);
+        let mut ws = BackboneWorkspace::new(&cfg, 300);
+        let mut coords = crate::kernel_map::tests::random_coords(150, 6, 4);
+        let f = cfg.feat_dim;
+        let y1 = b.forward(&mut ws, &coords).unwrap().to_vec();
+        let by_coord: HashMap<[i32; 3], Vec<f32>> = coords
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c, y1[i * f..(i + 1) * f].to_vec()))
+            .collect();
+        coords.reverse();
+        let y2 = b.forward(&mut ws, &coords).unwrap().to_vec();
+        for (i, c) in coords.iter().enumerate() {
+            let a = &by_coord[c];
+            for (x, y) in a.iter().zip(&y2[i * f..(i + 1) * f]) {
+                assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0));
+            }
+        }
+    }
+
+    #[test]
+    fn degenerate_inputs() {
+        let cfg = ArchConfig::edge();
+        let b = model(&cfg);
+        let mut ws = BackboneWorkspace::new(&cfg, 16);
+        let f = cfg.feat_dim;
+        assert_eq!(b.forward(&mut ws, &[[-3, -7, -100]]).unwrap().len(), f);
+        let far = [
+            [-100000, 5, 0],
+            [0, 0, 0],
+            [99999, -99999, 12345],
+            [-1, -1, -1],
+        ];
+        let y = b.forward(&mut ws, &far).unwrap().to_vec();
+        assert_eq!(y.len(), 4 * f);
+        assert!(y.iter().all(|v| v.is_finite()));
+        // Far-apart voxels see nothing of each other: each equals its own single-voxel result,
+        // except [0,0,0] and [-1,-1,-1], which are neighbours.
+        let alone = b.forward(&mut ws, &[far[2]]).unwrap().to_vec();
+        for (x, y) in alone.iter().zip(&y[2 * f..3 * f]) {
+            assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0));
+        }
+        assert!(b.forward(&mut ws, &[]).unwrap().is_empty());
+        assert!(b.forward(&mut ws, &[[0; 3]; 17]).is_err());
+        assert!(b.forward(&mut ws, &[[0; 3], [0; 3]]).is_err());
+        assert!(b.forward(&mut ws, &[[i32::MAX, 0, 0]]).is_err());
+    }
+
+    #[test]
+    fn stem_kernel_is_the_configured_one() {
+        let cfg = ArchConfig::paper();
+        let s = layer_spec(&cfg, "backbone.conv0p1s1");
+        assert_eq!(s.kind, LayerKind::Sparse { k: 5, stride: 1 });
+    }
+}

@@ -1,1 +1,468 @@
-//! (to be written)
+//! Coordinate sets per tensor stride and the kernel maps of MinkowskiEngine's sparse convolutions
+//! on them (spec §1.2), built once per frame and shared by every convolution on the same set.
+//!
+//! - Kernel offsets follow ME: weight index `ix + k·iy + k²·iz` (x fastest); odd `k` gives offsets
+//!   `(i − k/2)·s`, even `k` gives `i·s`, with `s` the input's tensor stride.
+//! - Submanifold (stride 1, odd k): output set = input set; a convolution adds
+//!   `W[w] · x[o + offset_w]` to every output `o` whose neighbour exists. The centre offset is the
+//!   identity and is left implicit (a plain GEMM); the map is symmetric, so only the offsets before
+//!   the centre are searched and the others are their mirrors with roles swapped (as spconv does).
+//! - Stride 2, k = 2 from stride `s`: output coordinates `floor(c / 2s)·2s` (floor also for
+//!   negative coordinates); each input feeds exactly one output, at offset `delta = (c − o)/s` in
+//!   {0,1}³. The transposed convolution (k = 2, s = 2) uses the same map backwards, onto the
+//!   cached finer set: fine voxel `f` gets `W[delta] · x[parent(f)]`.
+//!
+//! Coordinate sets are sorted by packed key ([`voxel::pack`](crate::voxel::pack)), and neighbours
+//! are found by a merge join of the sorted keys with the keys shifted by an offset: exact, with no
+//! hash, no bounding-box grid and no memory beyond the pair lists, whatever the coordinates span.
+//! Every buffer is sized by the voxel capacity at construction; building allocates nothing.
+
+use crate::voxel::{in_range, pack, pack_offset, unpack, VoxelError};
+
+/// The offset of weight index `w` of a kernel of size `k` at tensor stride `s` (ME's order).
+pub fn kernel_offset(w: usize, k: usize, s: i32) -> [i32; 3] {
+    let i = [w % k, (w / k) % k, w / (k * k)];
+    let shift = if k % 2 == 1 { (k / 2) as i32 } else { 0 };
+    i.map(|v| (v as i32 - shift) * s)
+}
+
+/// Per-offset (input row, output row) pair lists, packed consecutively.
+#[derive(Debug, Clone)]
+pub struct KernelMap {
+    kvol: usize,
+    /// Pairs of offset `w` are `[start[w], start[w + 1])`.
+    start: Vec<usize>,
+    inp: Vec<u32>,
+    out: Vec<u32>,
+    /// Submanifold maps: the centre offset's identity pairs are implicit (its segment is empty).
+    identity_centre: bool,
+}
+
+impl KernelMap {
+    fn with_capacity(kvol: usize, pairs: usize) -> Self {
+        KernelMap {
+            kvol,
+            start: Vec::with_capacity(kvol + 1),
+            inp: Vec::with_capacity(pairs),
+            out: Vec::with_capacity(pairs),
+            identity_centre: false,
+        }
+    }
+
+    fn reset(&mut self, identity_centre: bool) {
+        self.start.clear();
+        self.start.push(0);
+        self.inp.clear();
+        self.out.clear();
+        self.identity_centre = identity_centre;
+    }
+
+    fn close_segment(&mut self) {
+        self.start.push(self.inp.len());
+    }
+
+    /// Kernel volume (number of offsets).
+    pub fn kvol(&self) -> usize {
+        self.kvol
+    }
+
+    /// The centre offset when its pairs are the identity (submanifold maps).
+    pub fn identity_centre(&self) -> Option<usize> {
+        self.identity_centre.then_some(self.kvol / 2)
+    }
+
+    /// (input rows, output rows) of offset `w` (empty for an implicit identity centre).
+    pub fn pairs(&self, w: usize) -> (&[u32], &[u32]) {
+        let r = self.start[w]..self.start[w + 1];
+        (&self.inp[r.clone()], &self.out[r])
+    }
+
+    /// Total explicit pairs.
+    pub fn len(&self) -> usize {
+        self.inp.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.inp.is_empty()
+    }
+
+    /// Largest pair count of one offset (sizes gather scratch).
+    pub fn max_pairs(&self) -> usize {
+        self.start
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Builds the submanifold map of an odd kernel `k` at stride `s` on sorted `keys`.
+    fn build_submanifold(&mut self, keys: &[u64], k: usize, s: i32) {
+        debug_assert!(k % 2 == 1 && self.kvol == k * k * k);
+        self.reset(true);
+        let centre = self.kvol / 2;
+        let n = keys.len();
+        // Offsets before the centre are lexicographically negative: the shifted key precedes
+        // the key, so one forward merge finds every (neighbour j, voxel i) with key j = key i + d.
+        for w in 0..centre {
+            let dk = pack_offset(kernel_offset(w, k, s));
+            let mut j = 0;
+            for (i, &ki) in keys.iter().enumerate() {
+                let t = ki.wrapping_add(dk);
+                while j < n && keys[j] < t {
+                    j += 1;
+                }
+                if j < n && keys[j] == t {
+                    self.inp.push(j as u32);
+                    self.out.push(i as u32);
+                }
+            }
+            self.close_segment();
+        }
+        self.close_segment(); // the implicit identity centre
+        for w in centre + 1..self.kvol {
+            let m = self.kvol - 1 - w;
+            let r = self.start[m]..self.start[m + 1];
+            self.inp.extend_from_slice(&self.out[r.clone()]);
+            self.out.extend_from_slice(&self.inp[r]);
+            self.close_segment();
+        }
+    }
+}
+
+/// One coordinate set at a tensor stride, sorted by key.
+#[derive(Debug, Clone)]
+pub struct CoordSet {
+    stride: i32,
+    coords: Vec<[i32; 3]>,
+    keys: Vec<u64>,
+}
+
+impl CoordSet {
+    fn with_capacity(stride: i32, cap: usize) -> Self {
+        CoordSet {
+            stride,
+            coords: Vec::with_capacity(cap),
+            keys: Vec::with_capacity(cap),
+        }
+    }
+    /// Tensor stride (in input-voxel units).
+    pub fn stride(&self) -> i32 {
+        self.stride
+    }
+    /// Coordinates in input-voxel units (multiples of the stride), sorted by key.
+    pub fn coords(&self) -> &[[i32; 3]] {
+        &self.coords
+    }
+    pub fn keys(&self) -> &[u64] {
+        &self.keys
+    }
+    pub fn len(&self) -> usize {
+        self.coords.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.coords.is_empty()
+    }
+}
+
+/// The coordinate sets of one frame at strides 1, 2, 4, … and their kernel maps.
+#[derive(Debug, Clone)]
+pub struct CoordHierarchy {
+    max_voxels: usize,
+    levels: Vec<CoordSet>,
+    /// (level, k, map) for each requested submanifold kernel.
+    subm: Vec<(usize, usize, KernelMap)>,
+    /// `down[l]`: level l → l + 1, inputs fine rows, outputs coarse rows, 8 offsets.
+    down: Vec<KernelMap>,
+    /// Level-0 row r is input row `perm[r]`.
+    perm: Vec<u32>,
+    perm_is_identity: bool,
+    tmp: Vec<(u64, u32)>,
+    parent: Vec<u32>,
+}
+
+impl CoordHierarchy {
+    /// Buffers for `levels` strides (1, 2, …, 2^(levels−1)), `max_voxels` input voxels, and the
+    /// submanifold maps `subm` = (level, odd k).
+    pub fn new(levels: usize, max_voxels: usize, subm: &[(usize, usize)]) -> Self {
+        assert!(levels >= 1);
+        CoordHierarchy {
+            max_voxels,
+            levels: (0..levels)
+                .map(|l| CoordSet::with_capacity(1 << l, max_voxels))
+                .collect(),
+            subm: subm
+                .iter()
+                .map(|&(l, k)| {
+                    assert!(l < levels && k % 2 == 1);
+                    let kvol = k * k * k;
+                    (
+                        l,
+                        k,
+                        KernelMap::with_capacity(kvol, (kvol - 1) * max_voxels),
+                    )
+                })
+                .collect(),
+            down: (1..levels)
+                .map(|_| KernelMap::with_capacity(8, max_voxels))
+                .collect(),
+            perm: Vec::with_capacity(max_voxels),
+            perm_is_identity: true,
+            tmp: Vec::with_capacity(max_voxels),
+            parent: Vec::with_capacity(max_voxels),
+        }
+    }
+
+    /// Builds every level and map for the unique input voxels `coords` (any order).
+    pub fn build(&mut self, coords: &[[i32; 3]]) -> Result<(), VoxelError> {
+        if coords.len() > self.max_voxels {
+            return Err(VoxelError::TooManyVoxels {
+                n: coords.len(),
+                cap: self.max_voxels,
+            });
+        }
+        self.tmp.clear();
+        for (i, &c) in coords.iter().enumerate() {
+            if !in_range(c) {
+                return Err(VoxelError::OutOfRange { index: i });
+            }
+            self.tmp.push((pack(c), i as u32));
+        }
+        if !self.tmp.windows(2).all(|w| w[0].0 < w[1].0) {
+            self.tmp.sort_unstable();
+            if let Some(w) = self.tmp.windows(2).find(|w| w[0].0 == w[1].0) {
+                return Err(VoxelError::Duplicate {
+                    index: w[0].1.max(w[1].1) as usize,
+                });
+            }
+        }
+        let l0 = &mut self.levels[0];
+        l0.keys.clear();
+        l0.coords.clear();
+        self.perm.clear();
+        for &(k, i) in &self.tmp {
+            l0.keys.push(k);
+            l0.coords.push(unpack(k));
+            self.perm.push(i);
+        }
+        self.perm_is_identity = self.perm.iter().enumerate().all(|(r, &i)| r == i as usize);
+
+        for l in 0..self.levels.len() - 1 {
+            let (fine, coarse) = self.levels.split_at_mut(l + 1);
+            build_down(
+                &fine[l],
+                &mut coarse[0],
+                &mut self.down[l],
+                &mut self.tmp,
+                &mut self.parent,
+            );
+        }
+        for (l, k, map) in &mut self.subm {
+            let set = &self.levels[*l];
+            map.build_submanifold(&set.keys, *k, set.stride);
+        }
+        Ok(())
+    }
+
+    pub fn levels(&self) -> usize {
+        self.levels.len()
+    }
+    pub fn level(&self, l: usize) -> &CoordSet {
+        &self.levels[l]
+    }
+    /// The submanifold map of kernel `k` on level `l` (must have been requested in `new`).
+    pub fn submanifold(&self, l: usize, k: usize) -> &KernelMap {
+        &self
+            .subm
+            .iter()
+            .find(|(ml, mk, _)| *ml == l && *mk == k)
+            .unwrap_or_else(|| panic!("no k={k} map requested on level {l}"))
+            .2
+    }
+    /// The stride-2 map from level `l` (inputs) to level `l + 1` (outputs).
+    pub fn down(&self, l: usize) -> &KernelMap {
+        &self.down[l]
+    }
+    /// Level-0 row r holds input row `perm()[r]`; `None` when that is the identity.
+    pub fn perm(&self) -> Option<&[u32]> {
+        (!self.perm_is_identity).then_some(&self.perm[..])
+    }
+}
+
+/// Builds the stride-2 coarse set of `fine` and the map between them.
+fn build_down(
+    fine: &CoordSet,
+    coarse: &mut CoordSet,
+    map: &mut KernelMap,
+    tmp: &mut Vec<(u64, u32)>,
+    parent: &mut Vec<u32>,
+) {
+    let s = fine.stride;
+    let s2 = 2 * s;
+    let floor = |c: [i32; 3]| c.map(|v| v.div_euclid(s2) * s2);
+    tmp.clear();
+    tmp.extend(
+        fine.coords
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (pack(floor(c)), i as u32)),
+    );
+    tmp.sort_unstable();
+    coarse.keys.clear();
+    coarse.coords.clear();
+    parent.clear();
+    parent.resize(fine.len(), 0);
+    for &(k, i) in tmp.iter() {
+        if coarse.keys.last() != Some(&k) {
+            coarse.keys.push(k);
+            coarse.coords.push(unpack(k));
+        }
+        parent[i as usize] = (coarse.keys.len() - 1) as u32;
+    }
+    // Counting sort of the fine rows by their offset index, fine rows ascending in each.
+    let delta = |c: [i32; 3]| {
+        let p = floor(c);
+        let d = [0, 1, 2].map(|a| ((c[a] - p[a]) / s) as usize);
+        d[0] + 2 * d[1] + 4 * d[2]
+    };
+    let mut start = [0usize; 9];
+    for &c in &fine.coords {
+        start[delta(c) + 1] += 1;
+    }
+    for w in 0..8 {
+        start[w + 1] += start[w];
+    }
+    map.reset(false);
+    map.inp.resize(fine.len(), 0);
+    map.out.resize(fine.len(), 0);
+    let mut cursor = start;
+    for (i, &c) in fine.coords.iter().enumerate() {
+        let w = delta(c);
+        map.inp[cursor[w]] = i as u32;
+        map.out[cursor[w]] = parent[i];
+        cursor[w] += 1;
+    }
+    map.start.clear();
+    map.start.extend_from_slice(&start);
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    /// Deterministic small random sparse grid (with negative coordinates).
+    pub(crate) fn random_coords(n: usize, span: i32, seed: u64) -> Vec<[i32; 3]> {
+        let mut state = seed;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 33) % (2 * span as u64)) as i32 - span
+        };
+        let mut seen = std::collections::HashSet::new();
+        let mut v = Vec::new();
+        while v.len() < n {
+            let c = [next(), next(), next()];
+            if seen.insert(c) {
+                v.push(c);
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn offsets_follow_me_order() {
+        assert_eq!(kernel_offset(0, 3, 1), [-1, -1, -1]);
+        assert_eq!(kernel_offset(1, 3, 1), [0, -1, -1]);
+        assert_eq!(kernel_offset(3, 3, 2), [-2, 0, -2]);
+        assert_eq!(kernel_offset(13, 3, 4), [0, 0, 0]);
+        assert_eq!(kernel_offset(124, 5, 1), [2, 2, 2]);
+        assert_eq!(kernel_offset(5, 2, 4), [4, 0, 4]);
+    }
+
+    #[test]
+    fn submanifold_map_matches_brute_force_and_is_symmetric() {
+        let coords = random_coords(400, 6, 1);
+        let mut h = CoordHierarchy::new(2, 500, &[(0, 3), (0, 5), (1, 3)]);
+        h.build(&coords).unwrap();
+        for (l, k) in [(0, 3), (0, 5), (1, 3)] {
+            let set = h.level(l);
+            let index: HashMap<[i32; 3], u32> = set
+                .coords()
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (c, i as u32))
+                .collect();
+            let map = h.submanifold(l, k);
+            let kvol = k * k * k;
+            assert_eq!(map.identity_centre(), Some(kvol / 2));
+            for w in 0..kvol {
+                let d = kernel_offset(w, k, set.stride());
+                let mut want = Vec::new();
+                if w != kvol / 2 {
+                    for (o, c) in set.coords().iter().enumerate() {
+                        let nb = [c[0] + d[0], c[1] + d[1], c[2] + d[2]];
+                        if let Some(&i) = index.get(&nb) {
+                            want.push((i, o as u32));
+                        }
+                    }
+                }
+                let (inp, out) = map.pairs(w);
+                let mut got: Vec<_> = inp.iter().copied().zip(out.iter().copied()).collect();
+                got.sort_by_key(|p| p.1);
+                assert_eq!(got, want, "level {l} k {k} offset {w}");
+                // Symmetry: the mirror offset has the same pairs, roles swapped.
+                let (mi, mo) = map.pairs(kvol - 1 - w);
+                assert_eq!((mi, mo), (out, inp));
+            }
+        }
+    }
+
+    #[test]
+    fn stride2_floors_negative_coordinates() {
+        let coords = [[-1, 0, 0], [-2, -3, 1], [0, 0, 0], [1, 1, 1], [-4, 5, -5]];
+        let mut h = CoordHierarchy::new(3, 8, &[]);
+        h.build(&coords).unwrap();
+        let l1: Vec<_> = h.level(1).coords().to_vec();
+        for c in [[-2, 0, 0], [-2, -4, 0], [0, 0, 0], [-4, 4, -6]] {
+            assert!(l1.contains(&c), "{c:?} missing from {l1:?}");
+        }
+        assert_eq!(l1.len(), 4);
+        let l2 = h.level(2).coords();
+        for c in [[-4, 0, 0], [-4, -4, 0], [0, 0, 0], [-4, 4, -8]] {
+            assert!(l2.contains(&c), "{c:?} missing from {l2:?}");
+        }
+        // Every fine voxel appears exactly once, at its delta, under its parent.
+        for l in 0..2 {
+            let (fine, coarse, map) = (h.level(l), h.level(l + 1), h.down(l));
+            let mut seen = vec![false; fine.len()];
+            for w in 0..8 {
+                let d = kernel_offset(w, 2, fine.stride());
+                let (inp, out) = map.pairs(w);
+                for (&f, &c) in inp.iter().zip(out) {
+                    let (f, c) = (fine.coords()[f as usize], coarse.coords()[c as usize]);
+                    assert_eq!([c[0] + d[0], c[1] + d[1], c[2] + d[2]], f);
+                }
+                inp.iter().for_each(|&f| seen[f as usize] = true);
+            }
+            assert!(seen.iter().all(|&s| s));
+            assert_eq!(map.len(), fine.len());
+        }
+    }
+
+    #[test]
+    fn unsorted_input_gets_a_permutation_and_duplicates_are_refused() {
+        let mut h = CoordHierarchy::new(1, 4, &[(0, 3)]);
+        h.build(&[[0, 0, 1], [0, 0, 0]]).unwrap();
+        assert_eq!(h.perm(), Some(&[1u32, 0][..]));
+        assert_eq!(h.level(0).coords(), &[[0, 0, 0], [0, 0, 1]]);
+        h.build(&[[0, 0, 0], [0, 0, 1]]).unwrap();
+        assert_eq!(h.perm(), None);
+        assert_eq!(
+            h.build(&[[0, 0, 1], [0, 0, 0], [0, 0, 1]]),
+            Err(VoxelError::Duplicate { index: 2 })
+        );
+        assert!(h.build(&[[0; 3]; 5]).is_err());
+        assert!(h.build(&[[1 << 21, 0, 0]]).is_err());
+    }
+}

@@ -1,1 +1,202 @@
-//! (to be written)
+//! Voxelization (spec §1.1): `coords = floor(xyz / s)` (f32 division, as the paper's numpy code
+//! does it), unique voxels, and the inverse map from each point to its voxel row, so per-voxel
+//! features can be taken back to the points.
+//!
+//! Voxels come out sorted by their packed key ([`pack`]: z, then y, then x), which is the order
+//! the kernel maps want (neighbours in x are adjacent rows), so the backbone needs no reordering.
+
+/// Bias added to every axis before packing, so that packed keys of valid coordinates are
+/// non-negative and order like `(z, y, x)` lexicographically.
+const BIAS: i64 = 1 << 20;
+/// Largest |coordinate| accepted: leaves room for the largest kernel offset (±32 at stride 16)
+/// and the stride-16 floor without leaving the 21 bits of an axis.
+pub const MAX_ABS_COORD: i32 = (1 << 20) - 64;
+
+/// Packs a voxel coordinate into a u64 key, 21 bits per axis, z most significant. Adding the
+/// packed form of a small offset ([`pack_offset`]) to a key gives the key of the shifted voxel,
+/// and the order of keys is the lexicographic (z, y, x) order of coordinates.
+#[inline]
+pub fn pack(c: [i32; 3]) -> u64 {
+    (((c[2] as i64 + BIAS) << 42) | ((c[1] as i64 + BIAS) << 21) | (c[0] as i64 + BIAS)) as u64
+}
+
+/// The inverse of [`pack`].
+#[inline]
+pub fn unpack(k: u64) -> [i32; 3] {
+    let m = (1u64 << 21) - 1;
+    [
+        ((k & m) as i64 - BIAS) as i32,
+        (((k >> 21) & m) as i64 - BIAS) as i32,
+        ((k >> 42) as i64 - BIAS) as i32,
+    ]
+}
+
+/// The key difference of an offset `d`: `pack(c + d) == pack(c).wrapping_add(pack_offset(d))`
+/// whenever both coordinates are in range.
+#[inline]
+pub fn pack_offset(d: [i32; 3]) -> u64 {
+    (((d[2] as i64) << 42) + ((d[1] as i64) << 21) + d[0] as i64) as u64
+}
+
+/// Whether a coordinate is inside the range the keys can hold.
+#[inline]
+pub fn in_range(c: [i32; 3]) -> bool {
+    c.iter().all(|v| v.abs() <= MAX_ABS_COORD)
+}
+
+/// Why a frame could not be voxelized.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum VoxelError {
+    #[error("{n} points exceed the capacity of {cap}")]
+    TooManyPoints { n: usize, cap: usize },
+    #[error("{n} voxels exceed the capacity of {cap}")]
+    TooManyVoxels { n: usize, cap: usize },
+    #[error("point or voxel {index} is not finite or lies beyond ±{MAX_ABS_COORD} voxels")]
+    OutOfRange { index: usize },
+    #[error("voxel size {0} must be positive and finite")]
+    BadVoxelSize(f32),
+    #[error("voxel {index} is a duplicate: the input voxels must be unique")]
+    Duplicate { index: usize },
+}
+
+/// Voxelization workspace, allocated once for `max_points` points and `max_voxels` voxels.
+#[derive(Debug)]
+pub struct Voxelizer {
+    max_points: usize,
+    max_voxels: usize,
+    /// (key, point index), sorted per frame.
+    sorted: Vec<(u64, u32)>,
+    coords: Vec<[i32; 3]>,
+    inverse: Vec<u32>,
+}
+
+impl Voxelizer {
+    pub fn new(max_points: usize, max_voxels: usize) -> Self {
+        Voxelizer {
+            max_points,
+            max_voxels,
+            sorted: Vec::with_capacity(max_points),
+            coords: Vec::with_capacity(max_voxels),
+            inverse: Vec::with_capacity(max_points),
+        }
+    }
+
+    /// Voxelizes `points` with edge `voxel_size`; results in [`coords`](Self::coords) and
+    /// [`inverse`](Self::inverse). No allocation.
+    pub fn voxelize(&mut self, points: &[[f32; 3]], voxel_size: f32) -> Result<(), VoxelError> {
+        if !(voxel_size > 0.0 && voxel_size.is_finite()) {
+            return Err(VoxelError::BadVoxelSize(voxel_size));
+        }
+        if points.len() > self.max_points {
+            return Err(VoxelError::TooManyPoints {
+                n: points.len(),
+                cap: self.max_points,
+            });
+        }
+        self.sorted.clear();
+        self.coords.clear();
+        self.inverse.clear();
+        let lim = MAX_ABS_COORD as f32;
+        for (i, p) in points.iter().enumerate() {
+            let mut c = [0i32; 3];
+            for a in 0..3 {
+                let v = (p[a] / voxel_size).floor();
+                // Also rejects NaN (the comparison is false).
+                if !(v.abs() <= lim) {
+                    return Err(VoxelError::OutOfRange { index: i });
+                }
+                c[a] = v as i32;
+            }
+            self.sorted.push((pack(c), i as u32));
+        }
+        self.sorted.sort_unstable();
+        self.inverse.resize(points.len(), 0);
+        let mut last = None;
+        for &(k, i) in &self.sorted {
+            if last != Some(k) {
+                if self.coords.len() == self.max_voxels {
+                    let n = count_unique(&self.sorted);
+                    self.coords.clear();
+                    return Err(VoxelError::TooManyVoxels {
+                        n,
+                        cap: self.max_voxels,
+                    });
+                }
+                self.coords.push(unpack(k));
+                last = Some(k);
+            }
+            self.inverse[i as usize] = (self.coords.len() - 1) as u32;
+        }
+        Ok(())
+    }
+
+    /// Unique voxel coordinates of the last frame, sorted by key.
+    pub fn coords(&self) -> &[[i32; 3]] {
+        &self.coords
+    }
+
+    /// For each point of the last frame, its row in [`coords`](Self::coords).
+    pub fn inverse(&self) -> &[u32] {
+        &self.inverse
+    }
+}
+
+fn count_unique(sorted: &[(u64, u32)]) -> usize {
+    sorted.windows(2).filter(|w| w[0].0 != w[1].0).count() + usize::from(!sorted.is_empty())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pack_roundtrip_and_offsets() {
+        for c in [[0, 0, 0], [-1, 5, -7], [MAX_ABS_COORD, -MAX_ABS_COORD, 3]] {
+            assert_eq!(unpack(pack(c)), c);
+            for d in [[-2, 1, 0], [32, -32, 16], [-1, -1, -1]] {
+                let s = [c[0] + d[0], c[1] + d[1], c[2] + d[2]];
+                assert_eq!(pack(c).wrapping_add(pack_offset(d)), pack(s));
+            }
+        }
+        // Key order is (z, y, x) lexicographic.
+        assert!(pack([5, 0, 0]) < pack([0, 1, 0]));
+        assert!(pack([0, 5, 0]) < pack([0, 0, 1]));
+        assert!(pack([-1, 0, 0]) < pack([0, 0, 0]));
+    }
+
+    #[test]
+    fn voxelize_floors_dedups_and_inverts() {
+        let mut v = Voxelizer::new(8, 8);
+        let pts = [
+            [0.001, 0.002, 0.003],
+            [-0.001, 0.0, 0.0],
+            [0.004, 0.0049, 0.0],
+            [0.012, -0.011, 0.02],
+        ];
+        v.voxelize(&pts, 0.005).unwrap();
+        assert_eq!(v.coords().len(), 3);
+        let c = |i: usize| v.coords()[v.inverse()[i] as usize];
+        assert_eq!(c(0), [0, 0, 0]);
+        assert_eq!(c(1), [-1, 0, 0]);
+        assert_eq!(c(2), [0, 0, 0]);
+        assert_eq!(c(3), [2, -3, 4]);
+        let keys: Vec<u64> = v.coords().iter().map(|&c| pack(c)).collect();
+        assert!(keys.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
+    fn voxelize_refuses_bad_input() {
+        let mut v = Voxelizer::new(4, 1);
+        assert_eq!(
+            v.voxelize(&[[f32::NAN, 0.0, 0.0]], 0.005),
+            Err(VoxelError::OutOfRange { index: 0 })
+        );
+        assert_eq!(
+            v.voxelize(&[[0.0; 3], [1.0, 0.0, 0.0]], 0.005),
+            Err(VoxelError::TooManyVoxels { n: 2, cap: 1 })
+        );
+        assert!(v.voxelize(&[[0.0; 3]; 5], 0.005).is_err());
+        assert!(v.voxelize(&[[0.0; 3]], 0.0).is_err());
+        assert!(v.voxelize(&[[1e5, 0.0, 0.0]], 0.005).is_err());
+    }
+}
