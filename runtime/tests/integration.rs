@@ -13,7 +13,9 @@ mod backbone_golden {
     fn fixture() -> Option<Vec<u8>> {
         let shared = std::env::var("ECONGRASP_SHARED")
             .map(PathBuf::from)
-            .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared")));
+            .unwrap_or_else(|_| {
+                PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared"))
+            });
         let path = shared.join("fixtures/me_tdunet_golden.safetensors");
         match std::fs::read(&path) {
             Ok(b) => Some(b),
@@ -32,7 +34,10 @@ mod backbone_golden {
             let name = spec.name.strip_prefix("backbone.").expect("backbone layer");
             // ME's names of the kernel and of the BatchNorm after it.
             let (kernel, bn) = if let Some(b) = name.strip_suffix(".downsample") {
-                (format!("{b}.downsample.0.kernel"), format!("{b}.downsample.1.bn"))
+                (
+                    format!("{b}.downsample.0.kernel"),
+                    format!("{b}.downsample.1.bn"),
+                )
             } else if let Some(b) = name.strip_suffix(".conv1") {
                 (format!("{name}.kernel"), format!("{b}.norm1.bn"))
             } else if let Some(b) = name.strip_suffix(".conv2") {
@@ -116,14 +121,20 @@ mod backbone_golden {
             let ours: HashMap<[i32; 3], usize> =
                 coords.iter().enumerate().map(|(i, &c)| (c, i)).collect();
             assert_eq!(ours.len(), me.len(), "{stage}: voxel count");
-            assert!(me.iter().all(|c| ours.contains_key(c)), "{stage}: coordinate sets differ");
+            assert!(
+                me.iter().all(|c| ours.contains_key(c)),
+                "{stage}: coordinate sets differ"
+            );
             let c = want.len() / sample.len();
             assert_eq!(feats.len(), coords.len() * c, "{stage}: width");
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             let mut max_err = 0f32;
             for (r, &s) in sample.iter().enumerate() {
                 let row = ours[&me[s as usize]];
-                for (a, b) in feats[row * c..(row + 1) * c].iter().zip(&want[r * c..(r + 1) * c]) {
+                for (a, b) in feats[row * c..(row + 1) * c]
+                    .iter()
+                    .zip(&want[r * c..(r + 1) * c])
+                {
                     max_err = max_err.max((a - b).abs());
                 }
             }
@@ -132,7 +143,10 @@ mod backbone_golden {
                 coords.len(),
                 max_err / scale
             );
-            assert!(max_err <= 1e-4 * scale, "{stage}: max error {max_err} > 1e-4 × {scale}");
+            assert!(
+                max_err <= 1e-4 * scale,
+                "{stage}: max error {max_err} > 1e-4 × {scale}"
+            );
         }
     }
 
@@ -151,7 +165,11 @@ mod backbone_golden {
         }
         runs.sort_by_key(|r| r.0);
         let (total, levels) = &runs[1];
-        println!("paper backbone, {} voxels: median {:.1} ms", input.len(), total.as_secs_f64() * 1e3);
+        println!(
+            "paper backbone, {} voxels: median {:.1} ms",
+            input.len(),
+            total.as_secs_f64() * 1e3
+        );
         for (name, d) in levels {
             println!("  {name:>12}: {:.1} ms", d.as_secs_f64() * 1e3);
         }
