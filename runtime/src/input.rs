@@ -1,1 +1,1017 @@
-//! (to be written)
+//! Point-cloud readers: PLY (ascii, binary little/big endian), NPY (N×3 float32/float64), and
+//! depth PNG (16-bit) with pinhole intrinsics and an optional workspace mask. Every reader gives
+//! camera-frame points `[x, y, z]` in metres and refuses a malformed file with the reason.
+//!
+//! Depth to points follows EconomicGrasp's `create_point_cloud_from_depth_image`:
+//! `z = d / scale`, `x = (u − cx)·z / fx`, `y = (v − cy)·z / fy`, pixels with `d = 0` (and, with
+//! a mask, mask = 0) skipped, row-major pixel order.
+
+use std::path::Path;
+
+/// Why an input file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum InputError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {reason}")]
+    Malformed { path: String, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+fn malformed(path: &Path, reason: impl Into<String>) -> InputError {
+    InputError::Malformed {
+        path: path.display().to_string(),
+        reason: reason.into(),
+    }
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, InputError> {
+    std::fs::read(path).map_err(|source| InputError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Pinhole intrinsics in pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+}
+
+impl std::str::FromStr for Intrinsics {
+    type Err = InputError;
+    /// Parses `fx,fy,cx,cy`.
+    fn from_str(s: &str) -> Result<Self, InputError> {
+        let v: Vec<f32> = s
+            .split(',')
+            .map(|t| t.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| {
+                InputError::Invalid(format!("intrinsics `{s}`: {e} (want fx,fy,cx,cy)"))
+            })?;
+        if v.len() != 4 {
+            return Err(InputError::Invalid(format!(
+                "intrinsics `{s}`: {} numbers, want 4 (fx,fy,cx,cy)",
+                v.len()
+            )));
+        }
+        let k = Intrinsics {
+            fx: v[0],
+            fy: v[1],
+            cx: v[2],
+            cy: v[3],
+        };
+        k.validate()?;
+        Ok(k)
+    }
+}
+
+impl Intrinsics {
+    pub fn validate(&self) -> Result<(), InputError> {
+        let ok = [self.fx, self.fy, self.cx, self.cy]
+            .iter()
+            .all(|v| v.is_finite())
+            && self.fx > 0.0
+            && self.fy > 0.0;
+        if ok {
+            Ok(())
+        } else {
+            Err(InputError::Invalid(format!(
+                "intrinsics {self:?}: must be finite with fx, fy > 0"
+            )))
+        }
+    }
+}
+
+/// How to turn a depth image into points.
+#[derive(Debug, Clone)]
+pub struct DepthParams {
+    pub intrinsics: Intrinsics,
+    /// Depth units per metre (1000 for millimetres).
+    pub depth_scale: f32,
+    /// Optional workspace mask PNG of the same size (nonzero = keep).
+    pub mask: Option<std::path::PathBuf>,
+}
+
+/// A 16-bit depth image, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u16>,
+}
+
+/// Converts a depth image into camera-frame points, writing into `out` (no allocation); returns
+/// how many were written. Pixels with zero depth or a zero mask are skipped; points beyond
+/// `out.len()` are dropped (size `out` to `w·h` to keep all).
+pub fn depth_to_points_into(
+    depth: &[u16],
+    width: usize,
+    height: usize,
+    k: &Intrinsics,
+    depth_scale: f32,
+    mask: Option<&[u8]>,
+    out: &mut [[f32; 3]],
+) -> usize {
+    debug_assert!(depth.len() >= width * height);
+    let inv_s = 1.0 / depth_scale;
+    let (ifx, ify) = (1.0 / k.fx, 1.0 / k.fy);
+    let mut n = 0;
+    for v in 0..height {
+        let row = &depth[v * width..(v + 1) * width];
+        let yf = (v as f32 - k.cy) * ify;
+        for (u, &d) in row.iter().enumerate() {
+            if d == 0 || mask.is_some_and(|m| m[v * width + u] == 0) {
+                continue;
+            }
+            if n == out.len() {
+                return n;
+            }
+            let z = d as f32 * inv_s;
+            out[n] = [(u as f32 - k.cx) * z * ifx, yf * z, z];
+            n += 1;
+        }
+    }
+    n
+}
+
+/// Reads a point cloud, choosing the reader by extension (`.ply`, `.npy`, `.png`; a PNG needs
+/// `depth`).
+pub fn read_points(path: &Path, depth: Option<&DepthParams>) -> Result<Vec<[f32; 3]>, InputError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
+        "ply" => read_ply(path),
+        "npy" => read_npy_points(path),
+        "png" => {
+            let p = depth.ok_or_else(|| {
+                InputError::Invalid(format!(
+                    "{}: a depth PNG needs --intrinsics fx,fy,cx,cy",
+                    path.display()
+                ))
+            })?;
+            read_depth_points(path, p)
+        }
+        _ => Err(InputError::Invalid(format!(
+            "{}: unknown input type (want .ply, .npy or a depth .png)",
+            path.display()
+        ))),
+    }
+}
+
+/// Reads a depth PNG (+ optional mask) into points.
+pub fn read_depth_points(path: &Path, p: &DepthParams) -> Result<Vec<[f32; 3]>, InputError> {
+    p.intrinsics.validate()?;
+    if !(p.depth_scale.is_finite() && p.depth_scale > 0.0) {
+        return Err(InputError::Invalid(format!(
+            "depth scale {} must be finite and > 0",
+            p.depth_scale
+        )));
+    }
+    let d = read_depth_png(path)?;
+    let mask = match &p.mask {
+        Some(m) => {
+            let (w, h, data) = read_mask_png(m)?;
+            if (w, h) != (d.width, d.height) {
+                return Err(malformed(
+                    m,
+                    format!(
+                        "mask is {w}×{h}, the depth image is {}×{}",
+                        d.width, d.height
+                    ),
+                ));
+            }
+            Some(data)
+        }
+        None => None,
+    };
+    let mut out = vec![[0f32; 3]; d.width * d.height];
+    let n = depth_to_points_into(
+        &d.data,
+        d.width,
+        d.height,
+        &p.intrinsics,
+        p.depth_scale,
+        mask.as_deref(),
+        &mut out,
+    );
+    out.truncate(n);
+    Ok(out)
+}
+
+fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), InputError> {
+    let bytes = read_file(path)?;
+    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
+    dec.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = dec
+        .read_info()
+        .map_err(|e| malformed(path, format!("not a readable PNG: {e}")))?;
+    let mut buf = vec![0u8; reader.output_buffer_size()];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| malformed(path, format!("corrupt PNG: {e}")))?;
+    buf.truncate(info.buffer_size());
+    Ok((info, buf))
+}
+
+/// Reads a single-channel 16-bit PNG (depth in sensor units).
+pub fn read_depth_png(path: &Path) -> Result<DepthImage, InputError> {
+    let (info, buf) = decode_png(path)?;
+    if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
+        return Err(malformed(
+            path,
+            format!(
+                "depth PNG must be 16-bit grayscale, this one is {:?} {:?}",
+                info.color_type, info.bit_depth
+            ),
+        ));
+    }
+    let (w, h) = (info.width as usize, info.height as usize);
+    let data: Vec<u16> = buf
+        .chunks_exact(2)
+        .take(w * h)
+        .map(|c| u16::from_be_bytes([c[0], c[1]]))
+        .collect();
+    if data.len() != w * h {
+        return Err(malformed(path, "PNG data shorter than its size"));
+    }
+    Ok(DepthImage {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+/// Reads a mask PNG of any type: a pixel is kept when any of its channels (alpha excluded) is
+/// nonzero. Returns (width, height, one byte per pixel, 0 or 1).
+pub fn read_mask_png(path: &Path) -> Result<(usize, usize, Vec<u8>), InputError> {
+    let (info, buf) = decode_png(path)?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    if info.bit_depth != png::BitDepth::Eight && info.bit_depth != png::BitDepth::Sixteen {
+        // Sub-byte depths: the row stride is packed; handle grayscale 1/2/4-bit.
+        if info.color_type != png::ColorType::Grayscale {
+            return Err(malformed(
+                path,
+                format!(
+                    "unsupported mask PNG {:?} {:?}",
+                    info.color_type, info.bit_depth
+                ),
+            ));
+        }
+        let bits = info.bit_depth as usize;
+        let stride = info.line_size;
+        let mut out = vec![0u8; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let bit = u * bits;
+                let byte = buf[v * stride + bit / 8];
+                let val = (byte >> (8 - bits - bit % 8)) & ((1 << bits) - 1) as u8;
+                out[v * w + u] = (val != 0) as u8;
+            }
+        }
+        return Ok((w, h, out));
+    }
+    let bytes_per_sample = if info.bit_depth == png::BitDepth::Sixteen {
+        2
+    } else {
+        1
+    };
+    let (channels, colour) = match info.color_type {
+        png::ColorType::Grayscale => (1, 1),
+        png::ColorType::GrayscaleAlpha => (2, 1),
+        png::ColorType::Rgb => (3, 3),
+        png::ColorType::Rgba => (4, 3),
+        png::ColorType::Indexed => (1, 1),
+    };
+    let px = channels * bytes_per_sample;
+    if buf.len() < w * h * px {
+        return Err(malformed(path, "PNG data shorter than its size"));
+    }
+    let out = buf
+        .chunks_exact(px)
+        .take(w * h)
+        .map(|p| p[..colour * bytes_per_sample].iter().any(|&b| b != 0) as u8)
+        .collect();
+    Ok((w, h, out))
+}
+
+/// An n-dimensional array read from a `.npy` file, converted to f32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NpyArray {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// Parses `.npy` bytes holding float32 or float64 (either byte order), C order.
+pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err("not a .npy file (bad magic)".into());
+    }
+    let major = bytes[6];
+    let (hlen, hstart) = match major {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 => {
+            if bytes.len() < 12 {
+                return Err("truncated .npy header".into());
+            }
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
+        }
+        v => return Err(format!("unsupported .npy version {v}")),
+    };
+    let header = bytes
+        .get(hstart..hstart + hlen)
+        .ok_or("truncated .npy header")?;
+    let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
+    let field = |key: &str| -> Result<&str, String> {
+        let i = header
+            .find(&format!("'{key}'"))
+            .ok_or(format!("header has no '{key}'"))?;
+        let rest = &header[i + key.len() + 2..];
+        let rest = rest.trim_start().strip_prefix(':').ok_or("bad header")?;
+        Ok(rest.trim_start())
+    };
+    let descr = field("descr")?;
+    let descr = descr
+        .strip_prefix('\'')
+        .and_then(|d| d.split('\'').next())
+        .ok_or("bad descr")?;
+    let (big, size) = match descr {
+        "<f4" | "|f4" | "=f4" => (false, 4),
+        ">f4" => (true, 4),
+        "<f8" | "|f8" | "=f8" => (false, 8),
+        ">f8" => (true, 8),
+        d => return Err(format!("dtype '{d}' (want float32 or float64)")),
+    };
+    if field("fortran_order")?.starts_with("True") {
+        return Err("Fortran-order arrays are not supported (save with C order)".into());
+    }
+    let shape_s = field("shape")?;
+    let shape_s = shape_s
+        .strip_prefix('(')
+        .and_then(|s| s.split(')').next())
+        .ok_or("bad shape")?;
+    let shape: Vec<usize> = shape_s
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| format!("bad shape entry '{s}'"))
+        })
+        .collect::<Result<_, _>>()?;
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &b| a.checked_mul(b))
+        .ok_or("shape overflows")?;
+    let data = &bytes[hstart + hlen..];
+    let need = n.checked_mul(size).ok_or("shape overflows")?;
+    if data.len() < need {
+        return Err(format!(
+            "truncated: shape {shape:?} needs {need} data bytes, file has {}",
+            data.len()
+        ));
+    }
+    let data = &data[..need];
+    let values = if size == 4 {
+        data.chunks_exact(4)
+            .map(|c| {
+                let a = [c[0], c[1], c[2], c[3]];
+                if big {
+                    f32::from_be_bytes(a)
+                } else {
+                    f32::from_le_bytes(a)
+                }
+            })
+            .collect()
+    } else {
+        data.chunks_exact(8)
+            .map(|c| {
+                let a: [u8; 8] = c.try_into().unwrap();
+                (if big {
+                    f64::from_be_bytes(a)
+                } else {
+                    f64::from_le_bytes(a)
+                }) as f32
+            })
+            .collect()
+    };
+    Ok(NpyArray {
+        shape,
+        data: values,
+    })
+}
+
+/// Reads an (N, 3) float32/float64 `.npy` point cloud.
+pub fn read_npy_points(path: &Path) -> Result<Vec<[f32; 3]>, InputError> {
+    let a = parse_npy(&read_file(path)?).map_err(|r| malformed(path, r))?;
+    if a.shape.len() != 2 || a.shape[1] != 3 {
+        return Err(malformed(
+            path,
+            format!("array shape {:?}, want (N, 3)", a.shape),
+        ));
+    }
+    Ok(a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PlyType {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl PlyType {
+    fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "char" | "int8" => PlyType::I8,
+            "uchar" | "uint8" => PlyType::U8,
+            "short" | "int16" => PlyType::I16,
+            "ushort" | "uint16" => PlyType::U16,
+            "int" | "int32" => PlyType::I32,
+            "uint" | "uint32" => PlyType::U32,
+            "float" | "float32" => PlyType::F32,
+            "double" | "float64" => PlyType::F64,
+            _ => return None,
+        })
+    }
+    fn size(self) -> usize {
+        match self {
+            PlyType::I8 | PlyType::U8 => 1,
+            PlyType::I16 | PlyType::U16 => 2,
+            PlyType::I32 | PlyType::U32 | PlyType::F32 => 4,
+            PlyType::F64 => 8,
+        }
+    }
+    fn read(self, b: &[u8], big: bool) -> f64 {
+        macro_rules! rd {
+            ($t:ty, $n:expr) => {{
+                let a: [u8; $n] = b[..$n].try_into().unwrap();
+                (if big {
+                    <$t>::from_be_bytes(a)
+                } else {
+                    <$t>::from_le_bytes(a)
+                }) as f64
+            }};
+        }
+        match self {
+            PlyType::I8 => b[0] as i8 as f64,
+            PlyType::U8 => b[0] as f64,
+            PlyType::I16 => rd!(i16, 2),
+            PlyType::U16 => rd!(u16, 2),
+            PlyType::I32 => rd!(i32, 4),
+            PlyType::U32 => rd!(u32, 4),
+            PlyType::F32 => rd!(f32, 4),
+            PlyType::F64 => rd!(f64, 8),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum PlyProp {
+    Scalar(String, PlyType),
+    List(PlyType, PlyType),
+}
+
+#[derive(Debug, Clone)]
+struct PlyElement {
+    name: String,
+    count: usize,
+    props: Vec<PlyProp>,
+}
+
+/// Reads the vertices (x, y, z) of a PLY file; other properties and elements are skipped.
+pub fn read_ply(path: &Path) -> Result<Vec<[f32; 3]>, InputError> {
+    parse_ply(&read_file(path)?).map_err(|r| malformed(path, r))
+}
+
+/// Parses PLY bytes (ascii, binary_little_endian or binary_big_endian) into vertex positions.
+pub fn parse_ply(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
+    if !bytes.starts_with(b"ply") {
+        return Err("not a PLY file (no `ply` magic)".into());
+    }
+    let end = bytes
+        .windows(10)
+        .position(|w| w == b"end_header")
+        .ok_or("no `end_header` line")?;
+    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| "header is not text")?;
+    let mut body = end + 10;
+    // The header ends with "end_header\n" (or "\r\n").
+    if bytes.get(body) == Some(&b'\r') {
+        body += 1;
+    }
+    if bytes.get(body) == Some(&b'\n') {
+        body += 1;
+    }
+    let mut format = None;
+    let mut elements: Vec<PlyElement> = Vec::new();
+    for line in header.lines().skip(1) {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        match t.first().copied() {
+            Some("format") => format = t.get(1).map(|s| s.to_string()),
+            Some("element") => {
+                if t.len() != 3 {
+                    return Err(format!("bad element line `{line}`"));
+                }
+                let count = t[2]
+                    .parse()
+                    .map_err(|_| format!("bad element count in `{line}`"))?;
+                elements.push(PlyElement {
+                    name: t[1].to_string(),
+                    count,
+                    props: Vec::new(),
+                });
+            }
+            Some("property") => {
+                let el = elements.last_mut().ok_or("property before any element")?;
+                let bad = || format!("bad property line `{line}`");
+                if t.get(1) == Some(&"list") {
+                    if t.len() != 5 {
+                        return Err(bad());
+                    }
+                    el.props.push(PlyProp::List(
+                        PlyType::parse(t[2]).ok_or_else(bad)?,
+                        PlyType::parse(t[3]).ok_or_else(bad)?,
+                    ));
+                } else {
+                    if t.len() != 3 {
+                        return Err(bad());
+                    }
+                    el.props.push(PlyProp::Scalar(
+                        t[2].to_string(),
+                        PlyType::parse(t[1]).ok_or_else(bad)?,
+                    ));
+                }
+            }
+            _ => {} // comment, obj_info, blank
+        }
+    }
+    let format = format.ok_or("no `format` line")?;
+    let vi = elements
+        .iter()
+        .position(|e| e.name == "vertex")
+        .ok_or("no `vertex` element")?;
+    let pos = |name: &str| {
+        elements[vi]
+            .props
+            .iter()
+            .position(|p| matches!(p, PlyProp::Scalar(n, _) if n == name))
+            .ok_or(format!("vertex has no `{name}` property"))
+    };
+    let (ix, iy, iz) = (pos("x")?, pos("y")?, pos("z")?);
+    let data = &bytes[body..];
+    match format.as_str() {
+        "ascii" => ply_ascii(data, &elements, vi, [ix, iy, iz]),
+        "binary_little_endian" => ply_binary(data, &elements, vi, [ix, iy, iz], false),
+        "binary_big_endian" => ply_binary(data, &elements, vi, [ix, iy, iz], true),
+        f => Err(format!("unknown PLY format `{f}`")),
+    }
+}
+
+fn ply_ascii(
+    data: &[u8],
+    elements: &[PlyElement],
+    vi: usize,
+    xyz: [usize; 3],
+) -> Result<Vec<[f32; 3]>, String> {
+    let text = std::str::from_utf8(data).map_err(|_| "ascii body is not text")?;
+    let mut tokens = text.split_ascii_whitespace();
+    let mut next = |what: &str| -> Result<f64, String> {
+        let t = tokens
+            .next()
+            .ok_or(format!("truncated: body ends inside {what}"))?;
+        t.parse::<f64>()
+            .map_err(|_| format!("bad number `{t}` in {what}"))
+    };
+    let mut out = Vec::new();
+    for (ei, el) in elements.iter().enumerate() {
+        if ei > vi {
+            break;
+        }
+        if ei == vi {
+            out.reserve(el.count);
+        }
+        for r in 0..el.count {
+            let mut p = [0f32; 3];
+            for (pi, prop) in el.props.iter().enumerate() {
+                match prop {
+                    PlyProp::Scalar(..) => {
+                        let v = next(&format!("{} {r}", el.name))?;
+                        if ei == vi {
+                            if let Some(k) = xyz.iter().position(|&x| x == pi) {
+                                p[k] = v as f32;
+                            }
+                        }
+                    }
+                    PlyProp::List(..) => {
+                        let n = next(&format!("{} {r}", el.name))?;
+                        if !(n >= 0.0 && n.fract() == 0.0) {
+                            return Err(format!("bad list count {n} in {} {r}", el.name));
+                        }
+                        for _ in 0..n as usize {
+                            next(&format!("{} {r}", el.name))?;
+                        }
+                    }
+                }
+            }
+            if ei == vi {
+                out.push(p);
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn ply_binary(
+    data: &[u8],
+    elements: &[PlyElement],
+    vi: usize,
+    xyz: [usize; 3],
+    big: bool,
+) -> Result<Vec<[f32; 3]>, String> {
+    let mut at = 0usize;
+    let mut out = Vec::new();
+    let trunc = |el: &PlyElement, r: usize| format!("truncated: data ends inside {} {r}", el.name);
+    for (ei, el) in elements.iter().enumerate() {
+        if ei > vi {
+            break;
+        }
+        let fixed: Option<usize> = el
+            .props
+            .iter()
+            .map(|p| match p {
+                PlyProp::Scalar(_, t) => Some(t.size()),
+                PlyProp::List(..) => None,
+            })
+            .sum();
+        if ei < vi {
+            if let Some(sz) = fixed {
+                at = el
+                    .count
+                    .checked_mul(sz)
+                    .and_then(|n| n.checked_add(at))
+                    .filter(|&e| e <= data.len())
+                    .ok_or_else(|| trunc(el, el.count))?;
+                continue;
+            }
+        }
+        if ei == vi {
+            let need = fixed
+                .map(|s| s.saturating_mul(el.count))
+                .unwrap_or(el.count);
+            if need > data.len() - at {
+                return Err(format!(
+                    "truncated: {} vertices need at least {need} bytes, {} left",
+                    el.count,
+                    data.len() - at
+                ));
+            }
+            out.reserve(el.count);
+        }
+        for r in 0..el.count {
+            let mut p = [0f32; 3];
+            for (pi, prop) in el.props.iter().enumerate() {
+                match prop {
+                    PlyProp::Scalar(_, t) => {
+                        let b = data.get(at..at + t.size()).ok_or_else(|| trunc(el, r))?;
+                        if ei == vi {
+                            if let Some(k) = xyz.iter().position(|&x| x == pi) {
+                                p[k] = t.read(b, big) as f32;
+                            }
+                        }
+                        at += t.size();
+                    }
+                    PlyProp::List(ct, vt) => {
+                        let b = data.get(at..at + ct.size()).ok_or_else(|| trunc(el, r))?;
+                        let n = ct.read(b, big);
+                        if n < 0.0 {
+                            return Err(format!("negative list count in {} {r}", el.name));
+                        }
+                        at += ct.size() + n as usize * vt.size();
+                        if at > data.len() {
+                            return Err(trunc(el, r));
+                        }
+                    }
+                }
+            }
+            if ei == vi {
+                out.push(p);
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn npy(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
+        let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        let mut v = b"\x93NUMPY\x01\x00".to_vec();
+        v.extend((h.len() as u16).to_le_bytes());
+        v.extend(h.as_bytes());
+        v.extend(data);
+        v
+    }
+
+    #[test]
+    fn npy_f32_f64_and_errors() {
+        let f: Vec<u8> = [1f32, 2., 3., 4., 5., 6.]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let a = parse_npy(&npy("<f4", "(2, 3)", &f)).unwrap();
+        assert_eq!(a.shape, vec![2, 3]);
+        assert_eq!(a.data, vec![1., 2., 3., 4., 5., 6.]);
+        let d: Vec<u8> = [0.5f64, -1.25, 3.0]
+            .iter()
+            .flat_map(|v| v.to_be_bytes())
+            .collect();
+        let a = parse_npy(&npy(">f8", "(1, 3)", &d)).unwrap();
+        assert_eq!(a.data, vec![0.5, -1.25, 3.0]);
+        assert!(parse_npy(&npy("<i4", "(2, 3)", &f))
+            .unwrap_err()
+            .contains("'<i4'"));
+        assert!(parse_npy(&npy("<f4", "(3, 3)", &f))
+            .unwrap_err()
+            .contains("truncated"));
+        assert!(parse_npy(b"hello world").unwrap_err().contains("magic"));
+        let mut fortran = npy("<f4", "(2, 3)", &f);
+        let i = fortran.windows(5).position(|w| w == b"False").unwrap();
+        fortran[i..i + 5].copy_from_slice(b"True ");
+        assert!(parse_npy(&fortran).unwrap_err().contains("Fortran"));
+    }
+
+    #[test]
+    fn npy_file_shape_checked() {
+        let dir = std::env::temp_dir().join(format!("econgrasp-input-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("a.npy");
+        let f: Vec<u8> = [1f32, 2., 3., 4.]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        std::fs::write(&p, npy("<f4", "(4,)", &f)).unwrap();
+        let e = read_npy_points(&p).unwrap_err().to_string();
+        assert!(e.contains("shape [4], want (N, 3)"), "{e}");
+        std::fs::write(&p, npy("<f4", "(0, 3)", &[])).unwrap();
+        assert_eq!(read_npy_points(&p).unwrap(), Vec::<[f32; 3]>::new());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn ply_ascii_with_extra_properties_and_faces() {
+        let s = "ply\nformat ascii 1.0\ncomment hi\nelement vertex 2\nproperty float y\n\
+                 property uchar red\nproperty float x\nproperty double z\n\
+                 element face 1\nproperty list uchar int vertex_indices\nend_header\n\
+                 1.5 255 2.5 3.5\n-1 0 -2 -3\n3 0 1 1\n";
+        let p = parse_ply(s.as_bytes()).unwrap();
+        assert_eq!(p, vec![[2.5, 1.5, 3.5], [-2.0, -1.0, -3.0]]);
+        let trunc = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n\
+                     property float z\nend_header\n1 2 3\n4 5\n";
+        assert!(parse_ply(trunc.as_bytes())
+            .unwrap_err()
+            .contains("truncated"));
+        assert!(parse_ply(b"plx").unwrap_err().contains("magic"));
+        let noz = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n";
+        assert!(parse_ply(noz.as_bytes()).unwrap_err().contains("`z`"));
+    }
+
+    #[test]
+    fn ply_binary_skips_leading_elements() {
+        let mut v = b"ply\nformat binary_little_endian 1.0\nelement camera 1\nproperty float a\n\
+                      element meta 1\nproperty list uchar int ids\n\
+                      element vertex 2\nproperty double x\nproperty double y\nproperty double z\n\
+                      property uchar alpha\nend_header\n"
+            .to_vec();
+        v.extend(7f32.to_le_bytes());
+        v.push(2);
+        v.extend(1i32.to_le_bytes());
+        v.extend(2i32.to_le_bytes());
+        for p in [[0.1f64, 0.2, 0.3], [1.0, -2.0, 4.0]] {
+            for c in p {
+                v.extend(c.to_le_bytes());
+            }
+            v.push(9);
+        }
+        assert_eq!(
+            parse_ply(&v).unwrap(),
+            vec![[0.1, 0.2, 0.3], [1.0, -2.0, 4.0]]
+        );
+        let e = parse_ply(&v[..v.len() - 5]).unwrap_err();
+        assert!(e.contains("truncated"), "{e}");
+    }
+
+    fn close(a: &[[f32; 3]], b: &[[f32; 3]]) {
+        assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
+        for (p, q) in a.iter().zip(b) {
+            for k in 0..3 {
+                assert!((p[k] - q[k]).abs() < 1e-6, "{a:?} vs {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn depth_to_points_formula_and_mask() {
+        // 3×2 image, depth in mm.
+        let depth = [0u16, 1000, 2000, 500, 0, 1500];
+        let k = Intrinsics {
+            fx: 100.0,
+            fy: 200.0,
+            cx: 1.0,
+            cy: 0.5,
+        };
+        let mut out = [[0f32; 3]; 6];
+        let n = depth_to_points_into(&depth, 3, 2, &k, 1000.0, None, &mut out);
+        assert_eq!(n, 4);
+        // (u=1, v=0, d=1000): z=1, x=0, y=(0−0.5)·1/200; (u=2, v=0, d=2000): x=(2−1)·2/100;
+        // (u=0, v=1, d=500): x=(0−1)·0.5/100, y=0.5·0.5/200; (u=2, v=1, d=1500).
+        close(
+            &out[..4],
+            &[
+                [0.0, -0.0025, 1.0],
+                [0.02, -0.005, 2.0],
+                [-0.005, 0.00125, 0.5],
+                [0.015, 0.00375, 1.5],
+            ],
+        );
+        let mask = [1u8, 1, 0, 1, 1, 1];
+        let n = depth_to_points_into(&depth, 3, 2, &k, 1000.0, Some(&mask), &mut out);
+        assert_eq!(n, 3);
+        close(
+            &out[..3],
+            &[
+                [0.0, -0.0025, 1.0],
+                [-0.005, 0.00125, 0.5],
+                [0.015, 0.00375, 1.5],
+            ],
+        );
+        // A short output buffer truncates, never overflows.
+        let mut small = [[0f32; 3]; 2];
+        assert_eq!(
+            depth_to_points_into(&depth, 3, 2, &k, 1000.0, None, &mut small),
+            2
+        );
+        assert!("1,2,3".parse::<Intrinsics>().is_err());
+        assert!("1,2,3,x".parse::<Intrinsics>().is_err());
+        assert!("0,2,3,4".parse::<Intrinsics>().is_err());
+        assert_eq!(
+            "631.5, 631.2,638.4,366.5".parse::<Intrinsics>().unwrap(),
+            Intrinsics {
+                fx: 631.5,
+                fy: 631.2,
+                cx: 638.4,
+                cy: 366.5
+            }
+        );
+    }
+
+    fn write_png(path: &Path, w: u32, h: u32, ct: png::ColorType, bd: png::BitDepth, data: &[u8]) {
+        let f = std::fs::File::create(path).unwrap();
+        let mut e = png::Encoder::new(std::io::BufWriter::new(f), w, h);
+        e.set_color(ct);
+        e.set_depth(bd);
+        e.write_header().unwrap().write_image_data(data).unwrap();
+    }
+
+    #[test]
+    fn depth_png_and_mask_png() {
+        let dir = std::env::temp_dir().join(format!("econgrasp-png-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let d = dir.join("d.png");
+        let vals = [0u16, 1000, 2000, 500, 0, 1500];
+        let be: Vec<u8> = vals.iter().flat_map(|v| v.to_be_bytes()).collect();
+        write_png(
+            &d,
+            3,
+            2,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            &be,
+        );
+        assert_eq!(read_depth_png(&d).unwrap().data, vals);
+        let m = dir.join("m.png");
+        write_png(
+            &m,
+            3,
+            2,
+            png::ColorType::Grayscale,
+            png::BitDepth::Eight,
+            &[1, 1, 0, 255, 0, 7],
+        );
+        let params = DepthParams {
+            intrinsics: "100,200,1,0.5".parse().unwrap(),
+            depth_scale: 1000.0,
+            mask: Some(m.clone()),
+        };
+        let pts = read_points(&d, Some(&params)).unwrap();
+        close(
+            &pts,
+            &[
+                [0.0, -0.0025, 1.0],
+                [-0.005, 0.00125, 0.5],
+                [0.015, 0.00375, 1.5],
+            ],
+        );
+        // Wrong-size mask, 8-bit depth, not a PNG, PNG without intrinsics.
+        let m2 = dir.join("m2.png");
+        write_png(
+            &m2,
+            2,
+            2,
+            png::ColorType::Grayscale,
+            png::BitDepth::Eight,
+            &[1, 1, 1, 1],
+        );
+        let e = read_points(
+            &d,
+            Some(&DepthParams {
+                mask: Some(m2),
+                ..params.clone()
+            }),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("mask is 2×2"), "{e}");
+        let e = read_depth_png(&m).unwrap_err().to_string();
+        assert!(e.contains("16-bit grayscale"), "{e}");
+        let junk = dir.join("junk.png");
+        std::fs::write(&junk, b"not a png at all").unwrap();
+        assert!(read_depth_png(&junk)
+            .unwrap_err()
+            .to_string()
+            .contains("not a readable PNG"));
+        assert!(read_points(&d, None)
+            .unwrap_err()
+            .to_string()
+            .contains("--intrinsics"));
+        assert!(read_points(&dir.join("x.txt"), None).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn graspnet_example_frame() {
+        let shared = std::env::var("ECONGRASP_SHARED")
+            .unwrap_or(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").into());
+        let dir = Path::new(&shared).join("data/graspnet_example");
+        if !dir.join("depth.png").exists() {
+            eprintln!("skipped: {} not found", dir.display());
+            return;
+        }
+        let params = DepthParams {
+            intrinsics: "631.54864502,631.20751953,638.43517329,366.49904066"
+                .parse()
+                .unwrap(),
+            depth_scale: 1000.0,
+            mask: Some(dir.join("workspace_mask.png")),
+        };
+        let d = read_depth_png(&dir.join("depth.png")).unwrap();
+        assert_eq!((d.width, d.height), (1280, 720));
+        let all = read_points(
+            &dir.join("depth.png"),
+            Some(&DepthParams {
+                mask: None,
+                ..params.clone()
+            }),
+        )
+        .unwrap();
+        let masked = read_points(&dir.join("depth.png"), Some(&params)).unwrap();
+        assert_eq!(all.len(), d.data.iter().filter(|&&v| v > 0).count());
+        assert!(
+            masked.len() > 10_000 && masked.len() < all.len(),
+            "{}",
+            masked.len()
+        );
+        let (zmin, zmax) = masked
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), p| (a.min(p[2]), b.max(p[2])));
+        // Counted independently with a plain-Python PNG decoder (depth > 0; the mask is a 1-bit PNG).
+        assert_eq!((masked.len(), all.len()), (513_688, 825_160));
+        assert!(
+            (zmin - 0.302).abs() < 1e-6 && (zmax - 1.59).abs() < 1e-6,
+            "z {zmin}..{zmax}"
+        );
+    }
+}
