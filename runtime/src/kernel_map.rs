@@ -12,12 +12,17 @@
 //!   {0,1}³. The transposed convolution (k = 2, s = 2) uses the same map backwards, onto the
 //!   cached finer set: fine voxel `f` gets `W[delta] · x[parent(f)]`.
 //!
-//! Coordinate sets are sorted by packed key ([`voxel::pack`](crate::voxel::pack)), and neighbours
-//! are found by a merge join of the sorted keys with the keys shifted by an offset: exact, with no
-//! hash, no bounding-box grid and no memory beyond the pair lists, whatever the coordinates span.
-//! Every buffer is sized by the voxel capacity at construction; building allocates nothing.
+//! Coordinate sets are sorted by packed key ([`voxel::pack`](crate::voxel::pack)). Neighbours are
+//! looked up in a dense grid over the set's bounding box (one load per voxel and offset; only the
+//! set's own cells are written and reset), or, when the box is too large for the grid (voxels far
+//! apart), by a merge join of the sorted keys with the keys shifted by the offset. Both are exact
+//! and give identical maps. Every buffer is sized at construction; building allocates nothing.
 
 use crate::voxel::{in_range, pack, pack_offset, unpack, VoxelError};
+
+/// Cells of the dense lookup grid (32 MB, committed only where touched): a 1 × 1 × 0.6 m
+/// workspace at 5 mm is 4.8 M cells. Sets whose padded box is larger use merge joins.
+const GRID_CELLS: usize = 1 << 23;
 
 /// The offset of weight index `w` of a kernel of size `k` at tensor stride `s` (ME's order).
 pub fn kernel_offset(w: usize, k: usize, s: i32) -> [i32; 3] {
@@ -95,15 +100,15 @@ impl KernelMap {
             .unwrap_or(0)
     }
 
-    /// Builds the submanifold map of an odd kernel `k` at stride `s` on sorted `keys`.
-    fn build_submanifold(&mut self, keys: &[u64], k: usize, s: i32) {
+    /// Builds the submanifold map of an odd kernel `k` at stride `s` on sorted `keys` by merge
+    /// joins (no memory, any coordinate span).
+    fn build_submanifold_merge(&mut self, keys: &[u64], k: usize, s: i32) {
         debug_assert!(k % 2 == 1 && self.kvol == k * k * k);
         self.reset(true);
-        let centre = self.kvol / 2;
         let n = keys.len();
         // Offsets before the centre are lexicographically negative: the shifted key precedes
         // the key, so one forward merge finds every (neighbour j, voxel i) with key j = key i + d.
-        for w in 0..centre {
+        for w in 0..self.kvol / 2 {
             let dk = pack_offset(kernel_offset(w, k, s));
             let mut j = 0;
             for (i, &ki) in keys.iter().enumerate() {
@@ -118,13 +123,102 @@ impl KernelMap {
             }
             self.close_segment();
         }
-        self.close_segment(); // the implicit identity centre
-        for w in centre + 1..self.kvol {
+        self.mirror();
+    }
+
+    /// The same map through a filled [`Grid`] of the set (one lookup per voxel and offset).
+    fn build_submanifold_grid(&mut self, grid: &Grid, k: usize) {
+        debug_assert!(k % 2 == 1 && self.kvol == k * k * k);
+        self.reset(true);
+        for w in 0..self.kvol / 2 {
+            let off = grid.offset(kernel_offset(w, k, 1));
+            for (i, &c) in grid.cell.iter().enumerate() {
+                let j = grid.cells[(c as i64 + off) as usize];
+                if j != 0 {
+                    self.inp.push(j - 1);
+                    self.out.push(i as u32);
+                }
+            }
+            self.close_segment();
+        }
+        self.mirror();
+    }
+
+    /// Closes the implicit identity centre and fills the offsets after it as mirrors of those
+    /// before it (roles swapped): a submanifold map is symmetric.
+    fn mirror(&mut self) {
+        self.close_segment();
+        for w in self.kvol / 2 + 1..self.kvol {
             let m = self.kvol - 1 - w;
             let r = self.start[m]..self.start[m + 1];
             self.inp.extend_from_slice(&self.out[r.clone()]);
             self.out.extend_from_slice(&self.inp[r]);
             self.close_segment();
+        }
+    }
+}
+
+/// Dense lookup over the padded bounding box of one coordinate set, in stride units: cell →
+/// row + 1 (0: empty). Zero between uses: only the set's own cells are written, then reset.
+#[derive(Debug, Clone)]
+struct Grid {
+    cells: Vec<u32>,
+    /// Cell of each row of the set.
+    cell: Vec<u32>,
+    /// Cells per step in y and in z.
+    sy: i64,
+    sz: i64,
+}
+
+impl Grid {
+    fn new(cells: usize, max_voxels: usize) -> Self {
+        Grid {
+            // Zeroed allocation: pages the frames never touch are never committed.
+            cells: vec![0; cells.min(u32::MAX as usize)],
+            cell: Vec::with_capacity(max_voxels),
+            sy: 0,
+            sz: 0,
+        }
+    }
+
+    /// Writes `set` into the grid with `pad` empty cells around its box; false (grid untouched)
+    /// when the box does not fit.
+    fn fill(&mut self, set: &CoordSet, pad: i32) -> bool {
+        if set.is_empty() {
+            return false;
+        }
+        let s = set.stride;
+        let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
+        for c in &set.coords {
+            for a in 0..3 {
+                lo[a] = lo[a].min(c[a] / s);
+                hi[a] = hi[a].max(c[a] / s);
+            }
+        }
+        let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64) + 1 + 2 * pad as i64);
+        if dims[0] * dims[1] * dims[2] > self.cells.len() as i64 {
+            return false;
+        }
+        self.sy = dims[0];
+        self.sz = dims[0] * dims[1];
+        self.cell.clear();
+        for (i, c) in set.coords.iter().enumerate() {
+            let r = [0, 1, 2].map(|a| (c[a] / s - lo[a] + pad) as i64);
+            let idx = (r[0] + r[1] * self.sy + r[2] * self.sz) as usize;
+            self.cells[idx] = i as u32 + 1;
+            self.cell.push(idx as u32);
+        }
+        true
+    }
+
+    /// Cell distance of an offset given in stride units.
+    fn offset(&self, d: [i32; 3]) -> i64 {
+        d[0] as i64 + d[1] as i64 * self.sy + d[2] as i64 * self.sz
+    }
+
+    fn clear(&mut self) {
+        for &c in &self.cell {
+            self.cells[c as usize] = 0;
         }
     }
 }
@@ -178,12 +272,23 @@ pub struct CoordHierarchy {
     perm_is_identity: bool,
     tmp: Vec<(u64, u32)>,
     parent: Vec<u32>,
+    grid: Grid,
 }
 
 impl CoordHierarchy {
     /// Buffers for `levels` strides (1, 2, …, 2^(levels−1)), `max_voxels` input voxels, and the
     /// submanifold maps `subm` = (level, odd k).
     pub fn new(levels: usize, max_voxels: usize, subm: &[(usize, usize)]) -> Self {
+        Self::with_grid(levels, max_voxels, subm, GRID_CELLS)
+    }
+
+    /// [`new`](Self::new) with a lookup grid of `grid_cells` cells (0: merge joins only).
+    pub fn with_grid(
+        levels: usize,
+        max_voxels: usize,
+        subm: &[(usize, usize)],
+        grid_cells: usize,
+    ) -> Self {
         assert!(levels >= 1);
         CoordHierarchy {
             max_voxels,
@@ -209,6 +314,7 @@ impl CoordHierarchy {
             perm_is_identity: true,
             tmp: Vec::with_capacity(max_voxels),
             parent: Vec::with_capacity(max_voxels),
+            grid: Grid::new(grid_cells, max_voxels),
         }
     }
 
@@ -256,9 +362,22 @@ impl CoordHierarchy {
                 &mut self.parent,
             );
         }
-        for (l, k, map) in &mut self.subm {
-            let set = &self.levels[*l];
-            map.build_submanifold(&set.keys, *k, set.stride);
+        for l in 0..self.levels.len() {
+            let set = &self.levels[l];
+            let Some(pad) = self.subm.iter().filter(|m| m.0 == l).map(|m| m.1 / 2).max() else {
+                continue;
+            };
+            let gridded = self.grid.fill(set, pad as i32);
+            for (_, k, map) in self.subm.iter_mut().filter(|m| m.0 == l) {
+                if gridded {
+                    map.build_submanifold_grid(&self.grid, *k);
+                } else {
+                    map.build_submanifold_merge(&set.keys, *k, set.stride);
+                }
+            }
+            if gridded {
+                self.grid.clear();
+            }
         }
         Ok(())
     }
@@ -416,6 +535,23 @@ pub(crate) mod tests {
                 assert_eq!((mi, mo), (out, inp));
             }
         }
+    }
+
+    #[test]
+    fn grid_and_merge_join_give_identical_maps() {
+        let coords = random_coords(600, 9, 2);
+        let subm = [(0, 3), (0, 5), (1, 3), (2, 3)];
+        let mut g = CoordHierarchy::new(3, 600, &subm);
+        let mut m = CoordHierarchy::with_grid(3, 600, &subm, 0);
+        g.build(&coords).unwrap();
+        m.build(&coords).unwrap();
+        for (l, k) in subm {
+            let (a, b) = (g.submanifold(l, k), m.submanifold(l, k));
+            assert!(!a.is_empty());
+            assert_eq!((&a.start, &a.inp, &a.out), (&b.start, &b.inp, &b.out));
+        }
+        // The grid is left clean for the next frame.
+        assert!(g.grid.cells.iter().all(|&c| c == 0));
     }
 
     #[test]
