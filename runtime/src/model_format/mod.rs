@@ -586,8 +586,9 @@ impl Model {
     }
 }
 
-impl WeightSource for Model {
-    fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
+impl Model {
+    /// Decodes one layer's weight and bias (the spec must match the file's shape).
+    pub fn read_layer(&self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
         self.spec_matches(spec)?;
         let wname = format!("{}.weight", spec.name);
         let we = &self.tensors[&wname];
@@ -612,6 +613,19 @@ impl WeightSource for Model {
             .tensor_f32(&bname)
             .ok_or_else(|| tensor_err(&bname, "missing"))?;
         Ok((w, bias))
+    }
+}
+
+// Implemented on a shared reference: building the network only reads the file.
+impl WeightSource for &Model {
+    fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
+        Model::read_layer(self, spec)
+    }
+}
+
+impl WeightSource for Model {
+    fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
+        self.read_layer(spec)
     }
 }
 
