@@ -214,6 +214,7 @@ mod tests {
     }
 
     /// Dense brute force: out[o] = Σ_w W[w] x[o + off_w] over existing neighbours.
+    #[allow(clippy::too_many_arguments)]
     fn reference_conv(
         out_coords: &[[i32; 3]],
         in_coords: &[[i32; 3]],

@@ -101,8 +101,8 @@ impl Voxelizer {
             let mut c = [0i32; 3];
             for a in 0..3 {
                 let v = (p[a] / voxel_size).floor();
-                // Also rejects NaN (the comparison is false).
-                if !(v.abs() <= lim) {
+                // Also rejects NaN.
+                if v.is_nan() || v.abs() > lim {
                     return Err(VoxelError::OutOfRange { index: i });
                 }
                 c[a] = v as i32;
