@@ -4,8 +4,34 @@
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
+//!
+//! - The instruction set is detected once ([`default_path`], overridable with
+//!   `ECONGRASP_KERNEL=portable|avx2|avx512`); a matrix is packed for one [`Path`] and always runs
+//!   on it, so tests and benches can build the same weights for several paths side by side.
+//! - f32 matrices run the f32 micro-kernels; matrices built with [`PackedMatrix::from_i8`] run
+//!   the int8 kernels (per-row activation quantisation, see [`int8`]), never a dequantised copy.
+//! - Sparse convolution: [`PackedMatrix::gather_matmul_scatter_add`] reads the input rows
+//!   through the gather index while packing and adds into the output rows through the scatter
+//!   index, so it needs no scratch memory and copies nothing beyond a plain GEMM.
+//! - Large products are split by rows over a persistent [`pool::ThreadPool`] ([`set_threads`]);
+//!   every row is computed the same way whatever the split, so results are bit-identical to one
+//!   thread. Nothing here allocates per call.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+mod driver;
+pub mod int8;
+mod pack;
+pub mod pool;
 pub mod portable;
+
+use driver::{F32Kernel, I8Kernel, Operands};
+use pack::{AlignedBuf, PackedI8};
+use pool::ThreadPool;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock, TryLockError};
 
 /// Weight storage of one `[cin, cout]` matrix.
 #[derive(Debug, Clone)]
@@ -18,49 +44,324 @@ pub enum Weights {
     },
 }
 
-/// A `[cin, cout]` weight matrix ready for the kernels.
+/// An instruction-set family for the micro-kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Path {
+    /// Plain Rust, vectorised by the compiler for the build target (any CPU, ARM included).
+    Portable,
+    /// AVX2 + FMA (f32) and AVX2 `pmaddubsw` (int8).
+    Avx2,
+    /// AVX-512F (f32) and AVX-512 VNNI `vpdpbusd` (int8; AVX2 int8 where VNNI is missing).
+    Avx512,
+}
+
+impl Path {
+    /// All paths, slowest first.
+    pub const ALL: [Path; 3] = [Path::Portable, Path::Avx2, Path::Avx512];
+
+    /// Whether this CPU can run the path's f32 kernels.
+    pub fn supported(self) -> bool {
+        match self {
+            Path::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx2 => cpu().avx2_fma,
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx512 => cpu().avx512f && cpu().avx2_fma,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Short name as accepted by `ECONGRASP_KERNEL`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Path::Portable => "portable",
+            Path::Avx2 => "avx2",
+            Path::Avx512 => "avx512",
+        }
+    }
+
+    /// Parses `portable`, `avx2` or `avx512` (case-insensitive).
+    pub fn parse(s: &str) -> Option<Path> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "portable" | "scalar" | "generic" => Some(Path::Portable),
+            "avx2" | "avx2-fma" => Some(Path::Avx2),
+            "avx512" | "avx-512" | "avx512-vnni" | "avx512f" => Some(Path::Avx512),
+            _ => None,
+        }
+    }
+
+    /// The kernel that runs int8 matrices on this path (and this CPU).
+    fn int8_kernel(self) -> Int8Kernel {
+        match self {
+            Path::Portable => Int8Kernel::Portable,
+            Path::Avx2 => Int8Kernel::Avx2,
+            Path::Avx512 if cpu().avx512vnni => Int8Kernel::Avx512Vnni,
+            Path::Avx512 => Int8Kernel::Avx2,
+        }
+    }
+
+    /// Descriptive name of the f32 and int8 kernels of this path on this CPU:
+    /// `"avx512-vnni"`, `"avx512"` (int8 on AVX2), `"avx2-fma"` or `"portable"`.
+    pub fn describe(self) -> &'static str {
+        match (self, self.int8_kernel()) {
+            (Path::Avx512, Int8Kernel::Avx512Vnni) => "avx512-vnni",
+            (Path::Avx512, _) => "avx512",
+            (Path::Avx2, _) => "avx2-fma",
+            (Path::Portable, _) => "portable",
+        }
+    }
+
+    /// The best path this CPU supports.
+    pub fn best() -> Path {
+        *Path::ALL
+            .iter()
+            .rev()
+            .find(|p| p.supported())
+            .unwrap_or(&Path::Portable)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Int8Kernel {
+    Portable,
+    Avx2,
+    Avx512Vnni,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct CpuFeatures {
+    avx2_fma: bool,
+    avx512f: bool,
+    avx512vnni: bool,
+}
+
+fn cpu() -> CpuFeatures {
+    static CPU: OnceLock<CpuFeatures> = OnceLock::new();
+    *CPU.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            CpuFeatures {
+                avx2_fma: is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+                avx512f: is_x86_feature_detected!("avx512f"),
+                avx512vnni: is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512vnni"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            CpuFeatures::default()
+        }
+    })
+}
+
+/// The path new matrices are packed for: the best this CPU supports, or `ECONGRASP_KERNEL`
+/// (`portable`, `avx2`, `avx512`) when set; a request the CPU cannot run falls back to the best
+/// supported path below it, with a warning on stderr. Decided once per process.
+pub fn default_path() -> Path {
+    static PATH: OnceLock<Path> = OnceLock::new();
+    *PATH.get_or_init(|| {
+        let best = Path::best();
+        let Ok(req) = std::env::var("ECONGRASP_KERNEL") else {
+            return best;
+        };
+        match Path::parse(&req) {
+            None => {
+                eprintln!(
+                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx512; using {}",
+                    best.name()
+                );
+                best
+            }
+            Some(p) if p.supported() => p,
+            Some(p) => {
+                let fb = *Path::ALL[..Path::ALL.iter().position(|&q| q == p).unwrap_or(0)]
+                    .iter()
+                    .rev()
+                    .find(|q| q.supported())
+                    .unwrap_or(&Path::Portable);
+                eprintln!(
+                    "ECONGRASP_KERNEL={}: this CPU lacks it; using {}",
+                    p.name(),
+                    fb.name()
+                );
+                fb
+            }
+        }
+    })
+}
+
+/// Name of the kernels new matrices use, e.g. `"avx512-vnni"`, `"avx2-fma"`, `"portable"`.
+pub fn active_path() -> &'static str {
+    default_path().describe()
+}
+
+/// Floating-point operations of one `[m, k] · [k, n]` product (a multiply-add counts 2).
+pub fn gemm_flops(m: usize, k: usize, n: usize) -> u64 {
+    2 * m as u64 * k as u64 * n as u64
+}
+
+// ---------------------------------------------------------------------------------------------
+// Threads
+
+/// 0 = not set: use `ECONGRASP_THREADS` or the available parallelism.
+static THREADS: AtomicUsize = AtomicUsize::new(0);
+static POOL: Mutex<Option<ThreadPool>> = Mutex::new(None);
+/// Products below this many flops run on the calling thread (waking a worker costs µs).
+const PAR_MIN_FLOPS: u64 = 1 << 22;
+
+/// Sets how many threads large products use (1 = single-threaded). The global pool is rebuilt
+/// on the next large product.
+pub fn set_threads(n: usize) {
+    THREADS.store(n.max(1), Ordering::Relaxed);
+    let mut p = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    if p.as_ref().is_some_and(|p| p.threads() != n.max(1)) {
+        *p = None;
+    }
+}
+
+/// Threads large products use: [`set_threads`], else `ECONGRASP_THREADS`, else the available
+/// parallelism.
+pub fn threads() -> usize {
+    match THREADS.load(Ordering::Relaxed) {
+        0 => {
+            static DEFAULT: OnceLock<usize> = OnceLock::new();
+            *DEFAULT.get_or_init(|| {
+                std::env::var("ECONGRASP_THREADS")
+                    .ok()
+                    .and_then(|s| s.trim().parse::<usize>().ok())
+                    .filter(|&n| n > 0)
+                    .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            })
+        }
+        n => n,
+    }
+}
+
+/// Runs `f` with the global pool (created on first use), or with `None` when one thread is
+/// configured or the pool is busy (another thread's product, or a nested call).
+fn with_global_pool<R>(f: impl FnOnce(Option<&ThreadPool>) -> R) -> R {
+    let n = threads();
+    if n <= 1 {
+        return f(None);
+    }
+    let mut g = match POOL.try_lock() {
+        Ok(g) => g,
+        Err(TryLockError::Poisoned(e)) => e.into_inner(),
+        Err(TryLockError::WouldBlock) => return f(None),
+    };
+    if g.as_ref().map(|p| p.threads()) != Some(n) {
+        *g = Some(ThreadPool::new(n));
+    }
+    f(g.as_ref())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Packed matrix
+
+#[derive(Debug, Clone)]
+enum Packed {
+    F32(AlignedBuf<f32>),
+    I8(Int8Kernel, PackedI8),
+}
+
+/// A `[cin, cout]` weight matrix packed for one kernel path.
 #[derive(Debug, Clone)]
 pub struct PackedMatrix {
     cin: usize,
     cout: usize,
-    /// Row-major `[cin, cout]` f32 (int8 weights are dequantised here until the int8 kernels land).
-    w: Vec<f32>,
-    quantized: bool,
+    path: Path,
+    data: Packed,
+}
+
+/// Panel geometry `(MR, NR, VW)` of the kernel that runs a packed matrix.
+fn geometry(p: &Packed, path: Path) -> (usize, usize, usize) {
+    use portable::{PortableF32, PortableI8};
+    macro_rules! g {
+        ($k:ty) => {
+            (<$k>::MR, <$k>::NR, <$k>::VW)
+        };
+    }
+    match (p, path) {
+        (Packed::F32(_), Path::Portable) => g!(PortableF32),
+        #[cfg(target_arch = "x86_64")]
+        (Packed::F32(_), Path::Avx2) => g!(avx2::Avx2F32),
+        #[cfg(target_arch = "x86_64")]
+        (Packed::F32(_), Path::Avx512) => g!(avx512::Avx512F32),
+        (Packed::I8(Int8Kernel::Portable, _), _) => g!(PortableI8),
+        #[cfg(target_arch = "x86_64")]
+        (Packed::I8(Int8Kernel::Avx2, _), _) => g!(avx2::Avx2I8),
+        #[cfg(target_arch = "x86_64")]
+        (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => g!(avx512::Avx512Vnni),
+        #[allow(unreachable_patterns)]
+        _ => unreachable!("path not compiled for this target"),
+    }
 }
 
 impl PackedMatrix {
-    /// Packs a row-major `[cin, cout]` f32 matrix.
+    /// Packs a row-major `[cin, cout]` f32 matrix for [`default_path`].
     pub fn from_f32(cin: usize, cout: usize, w: &[f32]) -> Self {
-        assert_eq!(w.len(), cin * cout, "weight length must be cin*cout");
-        PackedMatrix {
-            cin,
-            cout,
-            w: w.to_vec(),
-            quantized: false,
-        }
+        Self::from_f32_on(default_path(), cin, cout, w)
     }
 
-    /// Packs a row-major `[cin, cout]` int8 matrix with per-output-channel scales `[cout]`.
+    /// Packs a row-major `[cin, cout]` int8 matrix with per-output-channel scales `[cout]` for
+    /// [`default_path`]; it runs on the int8 kernels.
     pub fn from_i8(cin: usize, cout: usize, q: &[i8], scale: &[f32]) -> Self {
-        assert_eq!(q.len(), cin * cout);
-        assert_eq!(scale.len(), cout);
-        let w = q
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| v as f32 * scale[i % cout])
-            .collect();
-        PackedMatrix {
-            cin,
-            cout,
-            w,
-            quantized: true,
-        }
+        Self::from_i8_on(default_path(), cin, cout, q, scale)
     }
 
     pub fn from_weights(cin: usize, cout: usize, w: &Weights) -> Self {
+        Self::from_weights_on(default_path(), cin, cout, w)
+    }
+
+    /// [`from_weights`](Self::from_weights) for an explicit path (tests, benches).
+    pub fn from_weights_on(path: Path, cin: usize, cout: usize, w: &Weights) -> Self {
         match w {
-            Weights::F32(v) => Self::from_f32(cin, cout, v),
-            Weights::I8 { q, scale } => Self::from_i8(cin, cout, q, scale),
+            Weights::F32(v) => Self::from_f32_on(path, cin, cout, v),
+            Weights::I8 { q, scale } => Self::from_i8_on(path, cin, cout, q, scale),
+        }
+    }
+
+    /// [`from_f32`](Self::from_f32) for an explicit path. Panics if the CPU lacks it.
+    pub fn from_f32_on(path: Path, cin: usize, cout: usize, w: &[f32]) -> Self {
+        assert_eq!(w.len(), cin * cout, "weight length must be cin*cout");
+        assert!(
+            path.supported(),
+            "kernel path {} is not supported by this CPU",
+            path.name()
+        );
+        let mut m = PackedMatrix {
+            cin,
+            cout,
+            path,
+            data: Packed::F32(AlignedBuf::zeroed(0)),
+        };
+        let (_, nr, vw) = geometry(&m.data, path);
+        m.data = Packed::F32(pack::pack_f32(cin, cout, w, nr, vw));
+        m
+    }
+
+    /// [`from_i8`](Self::from_i8) for an explicit path. Panics if the CPU lacks it.
+    pub fn from_i8_on(path: Path, cin: usize, cout: usize, q: &[i8], scale: &[f32]) -> Self {
+        assert_eq!(q.len(), cin * cout, "int8 weight length must be cin*cout");
+        assert_eq!(scale.len(), cout, "one scale per output channel");
+        assert!(
+            path.supported(),
+            "kernel path {} is not supported by this CPU",
+            path.name()
+        );
+        let k = path.int8_kernel();
+        let empty = PackedI8 {
+            q: AlignedBuf::zeroed(0),
+            scale: AlignedBuf::zeroed(0),
+            corr: AlignedBuf::zeroed(0),
+        };
+        let (_, nr, vw) = geometry(&Packed::I8(k, empty), path);
+        PackedMatrix {
+            cin,
+            cout,
+            path,
+            data: Packed::I8(k, pack::pack_i8(cin, cout, q, scale, nr, vw)),
         }
     }
 
@@ -71,43 +372,244 @@ impl PackedMatrix {
         self.cout
     }
     pub fn is_quantized(&self) -> bool {
-        self.quantized
+        matches!(self.data, Packed::I8(..))
+    }
+    /// The path this matrix was packed for.
+    pub fn path(&self) -> Path {
+        self.path
+    }
+    /// The kernel that runs this matrix: `"avx512-f32"`, `"avx512-vnni-int8"`, `"avx2-fma-f32"`,
+    /// `"avx2-int8"`, `"portable-f32"` or `"portable-int8"`.
+    pub fn kernel_name(&self) -> &'static str {
+        match (&self.data, self.path) {
+            (Packed::F32(_), Path::Portable) => "portable-f32",
+            (Packed::F32(_), Path::Avx2) => "avx2-fma-f32",
+            (Packed::F32(_), Path::Avx512) => "avx512-f32",
+            (Packed::I8(Int8Kernel::Portable, _), _) => "portable-int8",
+            (Packed::I8(Int8Kernel::Avx2, _), _) => "avx2-int8",
+            (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => "avx512-vnni-int8",
+        }
+    }
+    /// Bytes held by the packed weights (scales included).
+    pub fn packed_bytes(&self) -> usize {
+        match &self.data {
+            Packed::F32(b) => b.bytes(),
+            Packed::I8(_, p) => p.q.bytes() + p.scale.bytes() + p.corr.bytes(),
+        }
+    }
+    /// Flops of a product with `rows` rows (for GFLOP/s reports).
+    pub fn flops(&self, rows: usize) -> u64 {
+        gemm_flops(rows, self.cin, self.cout)
+    }
+    /// Scratch floats [`gather_matmul_scatter_add`](Self::gather_matmul_scatter_add) needs for
+    /// `pairs` pairs: none, since the gather and scatter are fused into the kernel.
+    pub fn scratch_len(&self, _pairs: usize) -> usize {
+        0
     }
 
-    /// `y[rows, cout] = x[rows, cin] · W` (or `+=` when `accumulate`).
+    /// `y[rows, cout] = x[rows, cin] · W` (or `+=` when `accumulate`), on the global pool when
+    /// large (see [`set_threads`]).
     pub fn matmul(&self, x: &[f32], rows: usize, y: &mut [f32], accumulate: bool) {
-        debug_assert!(x.len() >= rows * self.cin);
-        debug_assert!(y.len() >= rows * self.cout);
-        portable::gemm_f32(
-            rows, self.cout, self.cin, x, self.cin, &self.w, self.cout, y, self.cout, accumulate,
+        if self.flops(rows) < PAR_MIN_FLOPS {
+            self.matmul_with(None, x, rows, y, accumulate)
+        } else {
+            with_global_pool(|p| self.matmul_with(p, x, rows, y, accumulate))
+        }
+    }
+
+    /// [`matmul`](Self::matmul) on an explicit pool (`None`: the calling thread only).
+    pub fn matmul_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        accumulate: bool,
+    ) {
+        assert!(
+            x.len() >= rows * self.cin,
+            "x holds fewer than rows*cin values"
         );
+        assert!(
+            y.len() >= rows * self.cout,
+            "y holds fewer than rows*cout values"
+        );
+        let ops = Operands {
+            x: x.as_ptr(),
+            in_idx: None,
+            y: y.as_mut_ptr(),
+            out_idx: None,
+            accumulate,
+        };
+        self.run(pool, &ops, rows, true);
+    }
+
+    /// `y[i, cout] (+)= x[in_idx[i], cin] · W` for every `i`: the product of gathered rows into a
+    /// dense output (e.g. an output-stationary convolution's per-offset term).
+    pub fn gather_matmul(&self, x: &[f32], in_idx: &[u32], y: &mut [f32], accumulate: bool) {
+        let n = in_idx.len();
+        check_idx(in_idx, x.len(), self.cin, "in_idx");
+        assert!(
+            y.len() >= n * self.cout,
+            "y holds fewer than in_idx.len()*cout values"
+        );
+        let ops = Operands {
+            x: x.as_ptr(),
+            in_idx: Some(in_idx),
+            y: y.as_mut_ptr(),
+            out_idx: None,
+            accumulate,
+        };
+        if self.flops(n) < PAR_MIN_FLOPS {
+            self.run(None, &ops, n, true)
+        } else {
+            with_global_pool(|p| self.run(p, &ops, n, true))
+        }
     }
 
     /// Sparse-convolution step for one kernel offset: for each pair `i`,
     /// `y[out_idx[i]] += x[in_idx[i]] · W` (rows of `x` are `cin` wide, rows of `y` `cout` wide).
-    /// `scratch` must hold at least `in_idx.len() * (cin + cout)` floats.
+    /// Repeated output indices are summed correctly. `scratch` is not used (see
+    /// [`scratch_len`](Self::scratch_len)); it is kept so callers need not change.
     pub fn gather_matmul_scatter_add(
         &self,
         x: &[f32],
         in_idx: &[u32],
         out_idx: &[u32],
         y: &mut [f32],
-        scratch: &mut [f32],
+        _scratch: &mut [f32],
     ) {
-        let (cin, cout, n) = (self.cin, self.cout, in_idx.len());
-        debug_assert_eq!(n, out_idx.len());
-        let (a, c) = scratch[..n * (cin + cout)].split_at_mut(n * cin);
-        for (row, &i) in a.chunks_exact_mut(cin).zip(in_idx) {
-            row.copy_from_slice(&x[i as usize * cin..(i as usize + 1) * cin]);
+        if self.flops(in_idx.len()) < PAR_MIN_FLOPS {
+            self.gather_matmul_scatter_add_with(None, x, in_idx, out_idx, y)
+        } else {
+            with_global_pool(|p| self.gather_matmul_scatter_add_with(p, x, in_idx, out_idx, y))
         }
-        self.matmul(a, n, c, false);
-        for (row, &o) in c.chunks_exact(cout).zip(out_idx) {
-            for (yv, &cv) in y[o as usize * cout..(o as usize + 1) * cout]
-                .iter_mut()
-                .zip(row)
-            {
-                *yv += cv;
+    }
+
+    /// [`gather_matmul_scatter_add`](Self::gather_matmul_scatter_add) on an explicit pool. The
+    /// pairs are split between threads only when `out_idx` is strictly increasing (so no two
+    /// threads add into one row; kernel maps built in output order are); otherwise the output
+    /// column panels are split, or it runs on the calling thread.
+    pub fn gather_matmul_scatter_add_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        in_idx: &[u32],
+        out_idx: &[u32],
+        y: &mut [f32],
+    ) {
+        assert_eq!(
+            in_idx.len(),
+            out_idx.len(),
+            "in_idx and out_idx differ in length"
+        );
+        check_idx(in_idx, x.len(), self.cin, "in_idx");
+        check_idx(out_idx, y.len(), self.cout, "out_idx");
+        let ops = Operands {
+            x: x.as_ptr(),
+            in_idx: Some(in_idx),
+            y: y.as_mut_ptr(),
+            out_idx: Some(out_idx),
+            accumulate: true,
+        };
+        let by_rows = pool.is_some() && out_idx.windows(2).all(|w| w[0] < w[1]);
+        self.run(pool, &ops, in_idx.len(), by_rows);
+    }
+
+    /// Runs the kernel of this matrix over `n` rows, split over `pool` by row blocks
+    /// (`by_rows`) or by output panels.
+    fn run(&self, pool: Option<&ThreadPool>, ops: &Operands, n: usize, by_rows: bool) {
+        if n == 0 || self.cout == 0 {
+            return;
+        }
+        let (mr, nr, _) = geometry(&self.data, self.path);
+        let npanels = self.cout.div_ceil(nr);
+        let nblocks = n.div_ceil(mr);
+        let threads = pool.map_or(1, |p| p.threads());
+        if threads <= 1 || self.flops(n) < PAR_MIN_FLOPS || (!by_rows && npanels < 2) || nblocks < 2
+        {
+            // SAFETY: single thread; bounds were checked by the public entry points.
+            unsafe { self.kernel(ops, 0..n, 0..npanels) };
+            return;
+        }
+        let pool = pool.expect("threads > 1 implies a pool");
+        if by_rows {
+            // A few tasks per thread so a descheduled thread does not stall the product.
+            let tasks = nblocks.min(threads * 4);
+            let per = nblocks.div_ceil(tasks);
+            let tasks = nblocks.div_ceil(per);
+            pool.run(tasks, &|t| {
+                let r0 = t * per * mr;
+                let r1 = ((t + 1) * per * mr).min(n);
+                // SAFETY: tasks own disjoint rows of y (dense, or strictly increasing out_idx).
+                unsafe { self.kernel(ops, r0..r1, 0..npanels) };
+            });
+        } else {
+            let tasks = npanels.min(threads);
+            pool.run(tasks, &|t| {
+                let p0 = t * npanels / tasks;
+                let p1 = (t + 1) * npanels / tasks;
+                // SAFETY: tasks own disjoint column panels of y.
+                unsafe { self.kernel(ops, 0..n, p0..p1) };
+            });
+        }
+    }
+
+    /// # Safety
+    /// `ops` in bounds for `rows`; no concurrent writer to the same outputs.
+    unsafe fn kernel(
+        &self,
+        ops: &Operands,
+        rows: std::ops::Range<usize>,
+        panels: std::ops::Range<usize>,
+    ) {
+        use driver::{gemm_f32, gemm_i8};
+        let (ci, co) = (self.cin, self.cout);
+        match (&self.data, self.path) {
+            (Packed::F32(b), Path::Portable) => {
+                gemm_f32::<portable::PortableF32>(b.as_slice(), ci, co, ops, rows, panels)
             }
+            #[cfg(target_arch = "x86_64")]
+            (Packed::F32(b), Path::Avx2) => {
+                gemm_f32::<avx2::Avx2F32>(b.as_slice(), ci, co, ops, rows, panels)
+            }
+            #[cfg(target_arch = "x86_64")]
+            (Packed::F32(b), Path::Avx512) => {
+                gemm_f32::<avx512::Avx512F32>(b.as_slice(), ci, co, ops, rows, panels)
+            }
+            (Packed::I8(k, p), _) => {
+                let (q, s, c) = (p.q.as_slice(), p.scale.as_slice(), p.corr.as_slice());
+                match k {
+                    Int8Kernel::Portable => {
+                        gemm_i8::<portable::PortableI8>(q, s, c, ci, co, ops, rows, panels)
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::Avx2 => gemm_i8::<avx2::Avx2I8>(q, s, c, ci, co, ops, rows, panels),
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::Avx512Vnni => {
+                        gemm_i8::<avx512::Avx512Vnni>(q, s, c, ci, co, ops, rows, panels)
+                    }
+                    #[allow(unreachable_patterns)]
+                    _ => unreachable!("int8 kernel not compiled for this target"),
+                }
+            }
+            #[allow(unreachable_patterns)]
+            _ => unreachable!("path not compiled for this target"),
         }
     }
 }
+
+/// Panics with a clear message when an index would read or write outside its buffer (the
+/// kernels use raw pointers, so this check is what keeps them sound).
+fn check_idx(idx: &[u32], len: usize, width: usize, what: &str) {
+    let rows = len.checked_div(width).unwrap_or(usize::MAX);
+    if let Some(&m) = idx.iter().max() {
+        assert!(
+            (m as usize) < rows,
+            "{what} holds row {m} but the buffer has {rows} rows"
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests;

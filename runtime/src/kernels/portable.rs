@@ -32,3 +32,137 @@ pub fn gemm_f32(
         }
     }
 }
+
+use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
+
+/// Portable f32 micro-kernel: a 4×8 register tile in plain arrays, which the compiler keeps in
+/// vector registers (SSE2 on x86-64, NEON on aarch64).
+pub(crate) struct PortableF32;
+
+#[inline(always)]
+unsafe fn f32_tile<const MR: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: &[*mut f32; MAX_MR],
+    nvalid: usize,
+    accumulate: bool,
+) {
+    const NR: usize = PortableF32::NR;
+    let mut s = [[0f32; NR]; MR];
+    for p in 0..kc {
+        let bp = &*(b.add(p * NR) as *const [f32; NR]);
+        for r in 0..MR {
+            let av = *a.add(r * KC_F32 + p);
+            for j in 0..NR {
+                s[r][j] += av * bp[j];
+            }
+        }
+    }
+    for r in 0..MR {
+        let cr = std::slice::from_raw_parts_mut(c[r], nvalid);
+        for (j, v) in cr.iter_mut().enumerate() {
+            *v = if accumulate { *v + s[r][j] } else { s[r][j] };
+        }
+    }
+}
+
+impl F32Kernel for PortableF32 {
+    const MR: usize = 4;
+    const NR: usize = 8;
+    const VW: usize = 8;
+    unsafe fn tile(
+        mr: usize,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        _stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+    ) {
+        match mr {
+            4 => f32_tile::<4>(kc, a, b, c, nvalid, accumulate),
+            3 => f32_tile::<3>(kc, a, b, c, nvalid, accumulate),
+            2 => f32_tile::<2>(kc, a, b, c, nvalid, accumulate),
+            _ => f32_tile::<1>(kc, a, b, c, nvalid, accumulate),
+        }
+    }
+}
+
+/// Portable int8 micro-kernel: i8·i8 products summed in i32, 4×8 tile.
+pub(crate) struct PortableI8;
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn i8_tile<const MR: usize>(
+    groups: usize,
+    a: *const u8,
+    b: *const i8,
+    c: &[*mut f32; MAX_MR],
+    nvalid: usize,
+    accumulate: bool,
+    sa: &[f32; MAX_MR],
+    sw: *const f32,
+) {
+    const NR: usize = PortableI8::NR;
+    let mut s = [[0i32; NR]; MR];
+    for g in 0..groups {
+        let bg = &*(b.add(g * NR * 4) as *const [i8; NR * 4]);
+        for r in 0..MR {
+            let ar = &*(a.add(r * KC_I8 + g * 4) as *const [i8; 4]);
+            for j in 0..NR {
+                let mut d = 0i32;
+                for t in 0..4 {
+                    d += ar[t] as i32 * bg[j * 4 + t] as i32;
+                }
+                s[r][j] += d;
+            }
+        }
+    }
+    for r in 0..MR {
+        let cr = std::slice::from_raw_parts_mut(c[r], nvalid);
+        for (j, y) in cr.iter_mut().enumerate() {
+            let v = s[r][j] as f32 * (sa[r] * *sw.add(j));
+            *y = if accumulate { *y + v } else { v };
+        }
+    }
+}
+
+impl I8Kernel for PortableI8 {
+    const MR: usize = 4;
+    const NR: usize = 8;
+    const VW: usize = 8;
+    const XOR: u8 = 0;
+    unsafe fn tile(
+        mr: usize,
+        groups: usize,
+        a: *const u8,
+        b: *const i8,
+        _stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+        sa: &[f32; MAX_MR],
+        sw: *const f32,
+        _corr: *const i32,
+    ) {
+        match mr {
+            4 => i8_tile::<4>(groups, a, b, c, nvalid, accumulate, sa, sw),
+            3 => i8_tile::<3>(groups, a, b, c, nvalid, accumulate, sa, sw),
+            2 => i8_tile::<2>(groups, a, b, c, nvalid, accumulate, sa, sw),
+            _ => i8_tile::<1>(groups, a, b, c, nvalid, accumulate, sa, sw),
+        }
+    }
+    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
+        super::int8::absmax(std::slice::from_raw_parts(x, n))
+    }
+    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+        super::int8::quantize(
+            std::slice::from_raw_parts(x, n),
+            inv,
+            0,
+            std::slice::from_raw_parts_mut(dst, n),
+        )
+    }
+}

@@ -1,0 +1,215 @@
+//! AVX-512 micro-kernels: f32 12×32 (24 zmm accumulators, one broadcast FMA per 16 MACs) and
+//! int8 12×32 with VNNI `vpdpbusd` (64 MACs per instruction on `u8 = i8 + 128` activations, the
+//! excess `128·Σq` subtracted at the end). Narrow last panels use one vector and masked stores.
+
+use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
+use std::arch::x86_64::*;
+
+pub(crate) struct Avx512F32;
+pub(crate) struct Avx512Vnni;
+
+#[inline(always)]
+fn mask16(cols: usize) -> __mmask16 {
+    if cols >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << cols) - 1) as __mmask16
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn f32_tile<const MR: usize, const NV: usize>(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: &[*mut f32; MAX_MR],
+    nvalid: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    let mut bp = b;
+    for p in 0..kc {
+        let mut bv = [_mm512_setzero_ps(); NV];
+        for v in 0..NV {
+            bv[v] = _mm512_loadu_ps(bp.add(16 * v));
+        }
+        for r in 0..MR {
+            let av = _mm512_set1_ps(*a.add(r * KC_F32 + p));
+            for v in 0..NV {
+                acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
+            }
+        }
+        bp = bp.add(16 * NV);
+    }
+    for r in 0..MR {
+        for v in 0..NV {
+            let cp = c[r].add(16 * v);
+            let m = mask16(nvalid - 16 * v);
+            let mut out = acc[r][v];
+            if accumulate {
+                out = _mm512_add_ps(_mm512_maskz_loadu_ps(m, cp), out);
+            }
+            _mm512_mask_storeu_ps(cp, m, out);
+        }
+    }
+}
+
+impl F32Kernel for Avx512F32 {
+    const MR: usize = 12;
+    const NR: usize = 32;
+    const VW: usize = 16;
+    unsafe fn tile(
+        mr: usize,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+    ) {
+        macro_rules! go {
+            ($nv:literal; $($m:literal)*) => {
+                match mr {
+                    $($m => f32_tile::<$m, $nv>(kc, a, b, c, nvalid, accumulate),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        if stride == 32 {
+            go!(2; 1 2 3 4 5 6 7 8 9 10 11 12)
+        } else {
+            go!(1; 1 2 3 4 5 6 7 8 9 10 11 12)
+        }
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f,avx512vnni")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn vnni_tile<const MR: usize, const NV: usize>(
+    groups: usize,
+    a: *const u8,
+    b: *const i8,
+    c: &[*mut f32; MAX_MR],
+    nvalid: usize,
+    accumulate: bool,
+    sa: &[f32; MAX_MR],
+    sw: *const f32,
+    corr: *const i32,
+) {
+    let mut acc = [[_mm512_setzero_si512(); NV]; MR];
+    let mut bp = b;
+    for g in 0..groups {
+        let mut bv = [_mm512_setzero_si512(); NV];
+        for v in 0..NV {
+            bv[v] = _mm512_loadu_si512(bp.add(64 * v) as *const _);
+        }
+        for r in 0..MR {
+            let av = _mm512_set1_epi32((a.add(r * KC_I8 + 4 * g) as *const i32).read_unaligned());
+            for v in 0..NV {
+                acc[r][v] = _mm512_dpbusd_epi32(acc[r][v], av, bv[v]);
+            }
+        }
+        bp = bp.add(64 * NV);
+    }
+    for v in 0..NV {
+        let m = mask16(nvalid - 16 * v);
+        let swv = _mm512_loadu_ps(sw.add(16 * v));
+        let cv = if corr.is_null() {
+            _mm512_setzero_si512()
+        } else {
+            _mm512_loadu_si512(corr.add(16 * v) as *const _)
+        };
+        for r in 0..MR {
+            let cp = c[r].add(16 * v);
+            let sc = _mm512_mul_ps(_mm512_set1_ps(sa[r]), swv);
+            let mut out = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_sub_epi32(acc[r][v], cv)), sc);
+            if accumulate {
+                out = _mm512_add_ps(_mm512_maskz_loadu_ps(m, cp), out);
+            }
+            _mm512_mask_storeu_ps(cp, m, out);
+        }
+    }
+}
+
+impl I8Kernel for Avx512Vnni {
+    const MR: usize = 12;
+    const NR: usize = 32;
+    const VW: usize = 16;
+    const XOR: u8 = 0x80;
+    unsafe fn tile(
+        mr: usize,
+        groups: usize,
+        a: *const u8,
+        b: *const i8,
+        stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+        sa: &[f32; MAX_MR],
+        sw: *const f32,
+        corr: *const i32,
+    ) {
+        macro_rules! go {
+            ($nv:literal; $($m:literal)*) => {
+                match mr {
+                    $($m => vnni_tile::<$m, $nv>(groups, a, b, c, nvalid, accumulate, sa, sw, corr),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        if stride == 32 {
+            go!(2; 1 2 3 4 5 6 7 8 9 10 11 12)
+        } else {
+            go!(1; 1 2 3 4 5 6 7 8 9 10 11 12)
+        }
+    }
+    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
+        absmax512(x, n)
+    }
+    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+        quantize512(x, n, inv, 0x80, dst)
+    }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn absmax512(x: *const f32, n: usize) -> f32 {
+    let mut m = _mm512_setzero_ps();
+    let mut i = 0;
+    while i + 16 <= n {
+        m = _mm512_max_ps(m, _mm512_abs_ps(_mm512_loadu_ps(x.add(i))));
+        i += 16;
+    }
+    if i < n {
+        let v = _mm512_maskz_loadu_ps(mask16(n - i), x.add(i));
+        m = _mm512_max_ps(m, _mm512_abs_ps(v));
+    }
+    _mm512_reduce_max_ps(m)
+}
+
+/// Same values as [`super::int8::quantize`]: clamp, round to nearest even, saturate to i8.
+#[target_feature(enable = "avx512f")]
+unsafe fn quantize512(x: *const f32, n: usize, inv: f32, xor: u8, dst: *mut u8) {
+    let s = _mm512_set1_ps(inv);
+    let lo = _mm512_set1_ps(-127.0);
+    let hi = _mm512_set1_ps(127.0);
+    let flip = _mm_set1_epi8(xor as i8);
+    let mut i = 0;
+    while i < n {
+        let m = mask16(n - i);
+        let v = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, x.add(i)), s);
+        let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
+        let q = _mm512_cvtsepi32_epi8(_mm512_cvtps_epi32(v));
+        let q = _mm_xor_si128(q, flip);
+        if n - i >= 16 {
+            _mm_storeu_si128(dst.add(i) as *mut __m128i, q);
+        } else {
+            let mut t = [0u8; 16];
+            _mm_storeu_si128(t.as_mut_ptr() as *mut __m128i, q);
+            std::ptr::copy_nonoverlapping(t.as_ptr(), dst.add(i), n - i);
+        }
+        i += 16;
+    }
+}

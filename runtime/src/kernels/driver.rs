@@ -1,0 +1,240 @@
+//! The blocked GEMM loops shared by every instruction set: rows in blocks of the micro-kernel's
+//! `MR`, `K` in chunks that keep the activation strip in L1, output columns in the packed weight
+//! panels. Each row block's activations are copied (f32) or quantised (int8) into a strip on the
+//! stack, reading each row through the optional gather index, so the gather of a sparse
+//! convolution costs nothing beyond the packing every GEMM does; the tile writes through the
+//! optional scatter index straight into the output rows.
+
+use std::mem::MaybeUninit;
+
+/// Largest `MR` of any micro-kernel (the strip buffers are sized for it).
+pub(crate) const MAX_MR: usize = 12;
+/// f32 strip: `K` chunk (floats per row).
+pub(crate) const KC_F32: usize = 512;
+/// int8 strip: `K` chunk (bytes per row), a multiple of 4.
+pub(crate) const KC_I8: usize = 2048;
+
+/// An f32 micro-kernel: `c[r][0..nvalid] (+)= Σ_p a[r·KC_F32 + p] · b[p·stride + j]` for
+/// `r < mr`, `p < kc`, where `stride` is `NR`, or `VW` for a panel no wider than one vector.
+pub(crate) trait F32Kernel {
+    const MR: usize;
+    const NR: usize;
+    const VW: usize;
+    /// # Safety
+    /// The pointers must be valid for the extents above; the CPU must have the kernel's features.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        mr: usize,
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+    );
+}
+
+/// An int8 micro-kernel over `groups` groups of 4 `k`: integer dot `d[r][j]` of the strip row
+/// (`KC_I8` bytes apart, XORed with `XOR`) with panel `b` (`stride·4` bytes per group), then
+/// `c[r][j] (+)= ((d − corr[j]) as f32) · (sa[r] · sw[j])` (`corr` may be null: no correction).
+pub(crate) trait I8Kernel {
+    const MR: usize;
+    const NR: usize;
+    const VW: usize;
+    /// XOR applied to each quantised activation byte (0x80 turns i8 into u8 for `vpdpbusd`).
+    const XOR: u8;
+    /// # Safety
+    /// As for [`F32Kernel::tile`]; `sw` (and `corr` unless null) hold `stride` values.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        mr: usize,
+        groups: usize,
+        a: *const u8,
+        b: *const i8,
+        stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+        sa: &[f32; MAX_MR],
+        sw: *const f32,
+        corr: *const i32,
+    );
+    /// `max |x[i]|` over `n` floats.
+    ///
+    /// # Safety
+    /// `x` valid for `n` reads; CPU features present.
+    unsafe fn absmax(x: *const f32, n: usize) -> f32;
+    /// `dst[i] = (clamp(rne(x[i]·inv), −127, 127) as i8 as u8) ^ XOR`.
+    ///
+    /// # Safety
+    /// `x` valid for `n` reads, `dst` for `n` writes; CPU features present.
+    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8);
+}
+
+/// Where the rows of one GEMM come from and go to, as raw pointers so that threads can share them.
+#[derive(Clone, Copy)]
+pub(crate) struct Operands<'a> {
+    pub x: *const f32,
+    pub in_idx: Option<&'a [u32]>,
+    pub y: *mut f32,
+    pub out_idx: Option<&'a [u32]>,
+    pub accumulate: bool,
+}
+// SAFETY: the callers split the work so that no two threads write the same output element.
+unsafe impl Send for Operands<'_> {}
+unsafe impl Sync for Operands<'_> {}
+
+#[repr(C, align(64))]
+struct StripF32([f32; MAX_MR * KC_F32]);
+#[repr(C, align(64))]
+struct StripI8([u8; MAX_MR * KC_I8]);
+
+/// Even split of `k` into chunks of at most `max` (rounded up to `align`): `(count, size)`.
+pub(crate) fn chunks(k: usize, max: usize, align: usize) -> (usize, usize) {
+    let n = k.div_ceil(max).max(1);
+    (n, k.div_ceil(n).div_ceil(align) * align)
+}
+
+#[inline]
+fn row_ptrs(
+    ops: &Operands,
+    i0: usize,
+    mr: usize,
+    cin: usize,
+    cout: usize,
+) -> ([*const f32; MAX_MR], [*mut f32; MAX_MR]) {
+    let mut xs = [std::ptr::null::<f32>(); MAX_MR];
+    let mut ys = [std::ptr::null_mut::<f32>(); MAX_MR];
+    for r in 0..mr {
+        let i = i0 + r;
+        let ri = ops.in_idx.map_or(i, |v| v[i] as usize);
+        let ro = ops.out_idx.map_or(i, |v| v[i] as usize);
+        // SAFETY: indices were validated against the slice lengths by the caller.
+        unsafe {
+            xs[r] = ops.x.add(ri * cin);
+            ys[r] = ops.y.add(ro * cout);
+        }
+    }
+    (xs, ys)
+}
+
+/// f32 GEMM over rows `rows` and weight panels `panels` of a packed `[cin, cout]` matrix.
+///
+/// # Safety
+/// The CPU supports `K`; `packed` is laid out for `K`; `ops` rows are in bounds; no other thread
+/// writes the same output elements.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
+    packed: &[f32],
+    cin: usize,
+    cout: usize,
+    ops: &Operands,
+    rows: std::ops::Range<usize>,
+    panels: std::ops::Range<usize>,
+) {
+    let mut strip = MaybeUninit::<StripF32>::uninit();
+    let a = strip.as_mut_ptr() as *mut f32;
+    let (nch, kcs) = chunks(cin, KC_F32, 1);
+    let mut i0 = rows.start;
+    while i0 < rows.end {
+        let mr = K::MR.min(rows.end - i0);
+        let (xs, ys) = row_ptrs(ops, i0, mr, cin, cout);
+        for c in 0..nch {
+            let k0 = c * kcs;
+            let kc = kcs.min(cin - k0);
+            for r in 0..mr {
+                std::ptr::copy_nonoverlapping(xs[r].add(k0), a.add(r * KC_F32), kc);
+            }
+            for pj in panels.clone() {
+                let j0 = pj * K::NR;
+                let w = K::NR.min(cout - j0);
+                let stride = if w <= K::VW { K::VW } else { K::NR };
+                let b = packed.as_ptr().add(j0 * cin + k0 * stride);
+                let mut cs = [std::ptr::null_mut(); MAX_MR];
+                for r in 0..mr {
+                    cs[r] = ys[r].add(j0);
+                }
+                K::tile(mr, kc, a, b, stride, &cs, w, ops.accumulate || c > 0);
+            }
+        }
+        i0 += mr;
+    }
+}
+
+/// int8 GEMM: like [`gemm_f32`], with each row quantised symmetrically on the fly (its scale
+/// `max|x|/127` taken over the whole row) and the packed int8 panels of [`super::pack`].
+///
+/// # Safety
+/// As for [`gemm_f32`]; `sw` holds `npanels·NR` values, `corr` that many per `K` chunk.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
+    packed: &[i8],
+    sw: &[f32],
+    corr: &[i32],
+    cin: usize,
+    cout: usize,
+    ops: &Operands,
+    rows: std::ops::Range<usize>,
+    panels: std::ops::Range<usize>,
+) {
+    let mut strip = MaybeUninit::<StripI8>::uninit();
+    let a = strip.as_mut_ptr() as *mut u8;
+    let (nch, kcs) = chunks(cin, KC_I8, 4);
+    let kgroups = cin.div_ceil(4);
+    let mut i0 = rows.start;
+    while i0 < rows.end {
+        let mr = K::MR.min(rows.end - i0);
+        let (xs, ys) = row_ptrs(ops, i0, mr, cin, cout);
+        let mut sa = [0f32; MAX_MR];
+        let mut inv = [0f32; MAX_MR];
+        for r in 0..mr {
+            let m = K::absmax(xs[r], cin);
+            if m > 0.0 && m.is_finite() {
+                sa[r] = m / 127.0;
+                inv[r] = 127.0 / m;
+            }
+        }
+        for c in 0..nch {
+            let k0 = c * kcs;
+            let kc = kcs.min(cin - k0);
+            let kc4 = kc.div_ceil(4) * 4;
+            for r in 0..mr {
+                let dst = a.add(r * KC_I8);
+                K::quantize(xs[r].add(k0), kc, inv[r], dst);
+                for t in kc..kc4 {
+                    *dst.add(t) = K::XOR;
+                }
+            }
+            for pj in panels.clone() {
+                let j0 = pj * K::NR;
+                let w = K::NR.min(cout - j0);
+                let stride = if w <= K::VW { K::VW } else { K::NR };
+                let b = packed.as_ptr().add(j0 * kgroups * 4 + k0 * stride);
+                let mut cs = [std::ptr::null_mut(); MAX_MR];
+                for r in 0..mr {
+                    cs[r] = ys[r].add(j0);
+                }
+                let cr = if K::XOR != 0 {
+                    corr.as_ptr().add(c * sw.len() + j0)
+                } else {
+                    std::ptr::null()
+                };
+                K::tile(
+                    mr,
+                    kc4 / 4,
+                    a,
+                    b,
+                    stride,
+                    &cs,
+                    w,
+                    ops.accumulate || c > 0,
+                    &sa,
+                    sw.as_ptr().add(j0),
+                    cr,
+                );
+            }
+        }
+        i0 += mr;
+    }
+}

@@ -1,0 +1,258 @@
+//! A persistent worker pool for splitting one large GEMM across cores.
+//!
+//! Threads are spawned once; [`ThreadPool::run`] hands them a borrowed closure, joins in itself and
+//! returns when every task is done, so nothing is allocated per call (the job is passed as a
+//! lifetime-erased pointer that is only dereferenced while `run` is on the stack). Workers spin
+//! briefly after a job before sleeping on a condvar, so back-to-back GEMMs (one per kernel offset)
+//! do not pay a futex wake-up each. A `run` that finds the pool busy (nested or concurrent use)
+//! runs its tasks on the calling thread, which gives the same results and cannot deadlock.
+
+use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, TryLockError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// How long an idle worker spins before it blocks.
+const SPIN: Duration = Duration::from_micros(100);
+
+type Task = dyn Fn(usize) + Sync;
+
+/// A lifetime-erased pointer to the caller's closure; valid while `run` waits.
+#[derive(Clone, Copy)]
+struct Job(*const Task);
+// SAFETY: the pointee is `Sync` and outlives every use (see `ThreadPool::run`).
+unsafe impl Send for Job {}
+
+struct State {
+    generation: u64,
+    job: Option<Job>,
+    tasks: usize,
+    shutdown: bool,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    wake: Condvar,
+    done: Condvar,
+    /// Mirrors `State::generation` for the lock-free spin.
+    generation: AtomicU64,
+    next: AtomicUsize,
+    finished: AtomicUsize,
+    panicked: AtomicBool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A fixed set of worker threads plus the calling thread.
+pub struct ThreadPool {
+    shared: Arc<Shared>,
+    workers: Vec<JoinHandle<()>>,
+    run_lock: Mutex<()>,
+}
+
+impl std::fmt::Debug for ThreadPool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ThreadPool({} threads)", self.threads())
+    }
+}
+
+impl ThreadPool {
+    /// A pool of `threads` in total: the caller of [`run`](Self::run) plus `threads - 1` workers.
+    pub fn new(threads: usize) -> Self {
+        let shared = Arc::new(Shared {
+            state: Mutex::new(State {
+                generation: 0,
+                job: None,
+                tasks: 0,
+                shutdown: false,
+            }),
+            wake: Condvar::new(),
+            done: Condvar::new(),
+            generation: AtomicU64::new(0),
+            next: AtomicUsize::new(0),
+            finished: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+        });
+        let nworkers = threads.max(1) - 1;
+        let workers = (0..nworkers)
+            .map(|i| {
+                let s = shared.clone();
+                std::thread::Builder::new()
+                    .name(format!("econgrasp-gemm-{i}"))
+                    .spawn(move || worker(&s, nworkers))
+                    .expect("spawning a GEMM worker thread")
+            })
+            .collect();
+        ThreadPool {
+            shared,
+            workers,
+            run_lock: Mutex::new(()),
+        }
+    }
+
+    /// Threads that work on a job, the caller included.
+    pub fn threads(&self) -> usize {
+        self.workers.len() + 1
+    }
+
+    /// Calls `f(i)` for every `i in 0..tasks`, spread over the pool and the calling thread, and
+    /// returns when all calls are done. A panic in any task is re-raised here.
+    pub fn run<'a>(&self, tasks: usize, f: &'a (dyn Fn(usize) + Sync + 'a)) {
+        if self.workers.is_empty() || tasks <= 1 {
+            (0..tasks).for_each(f);
+            return;
+        }
+        let _guard = match self.run_lock.try_lock() {
+            Ok(g) => g,
+            Err(TryLockError::Poisoned(e)) => e.into_inner(),
+            Err(TryLockError::WouldBlock) => {
+                (0..tasks).for_each(f);
+                return;
+            }
+        };
+        let sh = &*self.shared;
+        let nworkers = self.workers.len();
+        // SAFETY: only the lifetime is erased; we do not return before every worker has
+        // reported `finished` for this generation, after which none touches the job.
+        let job = Job(unsafe {
+            std::mem::transmute::<*const (dyn Fn(usize) + Sync + 'a), *const Task>(f)
+        });
+        sh.next.store(0, Ordering::Relaxed);
+        sh.finished.store(0, Ordering::Relaxed);
+        sh.panicked.store(false, Ordering::Relaxed);
+        {
+            let mut st = lock(&sh.state);
+            st.job = Some(job);
+            st.tasks = tasks;
+            st.generation += 1;
+            sh.generation.store(st.generation, Ordering::Release);
+        }
+        sh.wake.notify_all();
+        let mine = catch_unwind(AssertUnwindSafe(|| loop {
+            let i = sh.next.fetch_add(1, Ordering::AcqRel);
+            if i >= tasks {
+                break;
+            }
+            f(i);
+        }));
+        let t0 = Instant::now();
+        while sh.finished.load(Ordering::Acquire) < nworkers && t0.elapsed() < SPIN {
+            std::hint::spin_loop();
+        }
+        if sh.finished.load(Ordering::Acquire) < nworkers {
+            let mut st = lock(&sh.state);
+            while sh.finished.load(Ordering::Acquire) < nworkers {
+                st = sh.done.wait(st).unwrap_or_else(|e| e.into_inner());
+            }
+        }
+        lock(&sh.state).job = None;
+        if let Err(p) = mine {
+            resume_unwind(p);
+        }
+        if sh.panicked.load(Ordering::Acquire) {
+            panic!("a GEMM worker task panicked");
+        }
+    }
+}
+
+fn worker(sh: &Shared, nworkers: usize) {
+    let mut seen = 0u64;
+    loop {
+        let t0 = Instant::now();
+        while sh.generation.load(Ordering::Acquire) == seen && t0.elapsed() < SPIN {
+            for _ in 0..64 {
+                std::hint::spin_loop();
+            }
+        }
+        let (job, tasks) = {
+            let mut st = lock(&sh.state);
+            while st.generation == seen && !st.shutdown {
+                st = sh.wake.wait(st).unwrap_or_else(|e| e.into_inner());
+            }
+            if st.shutdown {
+                return;
+            }
+            seen = st.generation;
+            match st.job {
+                Some(j) => (j, st.tasks),
+                None => continue,
+            }
+        };
+        loop {
+            let i = sh.next.fetch_add(1, Ordering::AcqRel);
+            if i >= tasks {
+                break;
+            }
+            // SAFETY: `run` keeps the closure alive until `finished` reaches `nworkers`.
+            let r = catch_unwind(AssertUnwindSafe(|| unsafe { (*job.0)(i) }));
+            if r.is_err() {
+                sh.panicked.store(true, Ordering::Release);
+            }
+        }
+        if sh.finished.fetch_add(1, Ordering::AcqRel) + 1 == nworkers {
+            let _st = lock(&sh.state);
+            sh.done.notify_one();
+        }
+    }
+}
+
+impl Drop for ThreadPool {
+    fn drop(&mut self) {
+        lock(&self.shared.state).shutdown = true;
+        self.shared.wake.notify_all();
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicU32;
+
+    #[test]
+    fn pool_runs_every_task_once() {
+        let pool = ThreadPool::new(3);
+        for round in 0..200 {
+            let hits: Vec<AtomicU32> = (0..37).map(|_| AtomicU32::new(0)).collect();
+            pool.run(37, &|i| {
+                hits[i].fetch_add(round + 1, Ordering::Relaxed);
+            });
+            assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == round + 1));
+        }
+    }
+
+    #[test]
+    fn pool_nested_run_falls_back_to_caller() {
+        let pool = ThreadPool::new(2);
+        let total = AtomicUsize::new(0);
+        pool.run(4, &|_| {
+            pool.run(5, &|j| {
+                total.fetch_add(j, Ordering::Relaxed);
+            });
+        });
+        assert_eq!(total.load(Ordering::Relaxed), 4 * 10);
+    }
+
+    #[test]
+    fn pool_propagates_panics_and_survives() {
+        let pool = ThreadPool::new(2);
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            pool.run(8, &|i| {
+                if i == 5 {
+                    panic!("boom");
+                }
+            })
+        }));
+        assert!(r.is_err());
+        let n = AtomicUsize::new(0);
+        pool.run(8, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 8);
+    }
+}
