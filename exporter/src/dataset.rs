@@ -1,8 +1,380 @@
-//! (to be written)
+//! Our own dataset format (safetensors files) and `exporter labels`.
+//!
+//! Layout of a dataset folder (what `exporter synth` writes):
+//! ```text
+//! DIR/
+//!   dataset.json                     # preset, splits, object list, parameters, timings
+//!   objects/<name>.dense.safetensors # dense labels per object (only with --dense)
+//!   scenes/scene_%04d/
+//!     economic.safetensors           # economic labels of the scene
+//!     collision.safetensors          # dense scene collision (only with --dense)
+//!     frames/%04d.safetensors        # one camera view
+//! ```
+//!
+//! Tensors (all little-endian, row-major):
+//!
+//! `*.dense.safetensors` (metadata `format = econgrasp-dense-v1`, `spacing`, `seed`):
+//! | name | dtype | shape | content |
+//! |---|---|---|---|
+//! | `points` | F32 | [Np,3] | label points, object frame (m) |
+//! | `scores` | U8 | [Np,300,12,4] | `10·μ` (1..=10), 0 = μ −1 (no force closure or self-collision) |
+//! | `widths` | U16 | [Np,300,12,4] | width in units of 10 µm |
+//!
+//! `collision.safetensors` (`format = econgrasp-collision-v1`): `obj_%03d` BOOL [Np_i,300,12,4]
+//! per object of the scene (scene order), true = collides with another object or the table
+//! (grasps with μ = −1 are not tested and read false).
+//!
+//! `economic.safetensors` (`format = econgrasp-economic-v1`): exactly the arrays of the paper's
+//! `generate_economic.py` ([`EconomicLabels`]): `points` F32 [Np,3], `rotations`, `depth`,
+//! `scores`, `widths` U8 [Np,300] (slot order), `pointid` U8 [Np], `vgraspness` F32 [Np,300]
+//! (object-view order), `topview` U16 [Np,300].
+
+use crate::labels::{DenseLabels, EconomicLabels, GRASPS_PER_POINT, NUM_ANGLES, NUM_DEPTHS};
+use crate::labels::{SceneCollision, NUM_VIEWS};
+use anyhow::{bail, Context, Result};
+use safetensors::{Dtype, SafeTensors};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// A tensor to be written: name, dtype, shape, little-endian bytes.
+pub struct OwnedTensor {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl OwnedTensor {
+    pub fn f32(name: &str, shape: Vec<usize>, v: &[f32]) -> Self {
+        let data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        OwnedTensor {
+            name: name.into(),
+            dtype: Dtype::F32,
+            shape,
+            data,
+        }
+    }
+    pub fn u8(name: &str, shape: Vec<usize>, v: Vec<u8>) -> Self {
+        OwnedTensor {
+            name: name.into(),
+            dtype: Dtype::U8,
+            shape,
+            data: v,
+        }
+    }
+    pub fn u16(name: &str, shape: Vec<usize>, v: &[u16]) -> Self {
+        let data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        OwnedTensor {
+            name: name.into(),
+            dtype: Dtype::U16,
+            shape,
+            data,
+        }
+    }
+    pub fn bool(name: &str, shape: Vec<usize>, v: &[bool]) -> Self {
+        OwnedTensor {
+            name: name.into(),
+            dtype: Dtype::BOOL,
+            shape,
+            data: v.iter().map(|&b| b as u8).collect(),
+        }
+    }
+}
+
+/// Writes tensors and string metadata to a safetensors file.
+pub fn write_tensors(
+    path: &Path,
+    tensors: &[OwnedTensor],
+    meta: HashMap<String, String>,
+) -> Result<()> {
+    let views = tensors
+        .iter()
+        .map(|t| {
+            let v = safetensors::tensor::TensorView::new(t.dtype, t.shape.clone(), &t.data)
+                .map_err(|e| anyhow::anyhow!("tensor {}: {e}", t.name))?;
+            Ok((t.name.clone(), v))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    safetensors::serialize_to_file(views, Some(meta), path)
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+}
+
+/// A safetensors file read into memory.
+pub struct TensorFile {
+    bytes: Vec<u8>,
+}
+
+impl TensorFile {
+    pub fn open(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        SafeTensors::deserialize(&bytes)
+            .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e}", path.display()))?;
+        Ok(TensorFile { bytes })
+    }
+
+    fn st(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).expect("validated at open")
+    }
+
+    pub fn metadata(&self) -> HashMap<String, String> {
+        SafeTensors::read_metadata(&self.bytes)
+            .ok()
+            .and_then(|(_, m)| m.metadata().clone())
+            .unwrap_or_default()
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.st().names().into_iter().map(String::from).collect()
+    }
+
+    /// Raw bytes and shape of tensor `name`, checking its dtype.
+    pub fn raw(&self, name: &str, dtype: Dtype) -> Result<(Vec<usize>, &[u8])> {
+        let st = self.st();
+        let t = st
+            .tensor(name)
+            .map_err(|_| anyhow::anyhow!("missing tensor `{name}`"))?;
+        if t.dtype() != dtype {
+            bail!(
+                "tensor `{name}` has dtype {:?}, expected {dtype:?}",
+                t.dtype()
+            );
+        }
+        let shape = t.shape().to_vec();
+        let data = t.data();
+        // Re-borrow from our own buffer (the view borrows it too).
+        let off = data.as_ptr() as usize - self.bytes.as_ptr() as usize;
+        Ok((shape, &self.bytes[off..off + data.len()]))
+    }
+
+    pub fn f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+        let (s, d) = self.raw(name, Dtype::F32)?;
+        Ok((
+            s,
+            d.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ))
+    }
+    pub fn u8(&self, name: &str) -> Result<(Vec<usize>, Vec<u8>)> {
+        let (s, d) = self.raw(name, Dtype::U8)?;
+        Ok((s, d.to_vec()))
+    }
+    pub fn u16(&self, name: &str) -> Result<(Vec<usize>, Vec<u16>)> {
+        let (s, d) = self.raw(name, Dtype::U16)?;
+        Ok((
+            s,
+            d.chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        ))
+    }
+    pub fn bool(&self, name: &str) -> Result<(Vec<usize>, Vec<bool>)> {
+        let (s, d) = self.raw(name, Dtype::BOOL)?;
+        Ok((s, d.iter().map(|&b| b != 0).collect()))
+    }
+
+    /// Sum of the tensor payload bytes (the header excluded).
+    pub fn payload_bytes(&self) -> u64 {
+        self.st()
+            .tensors()
+            .iter()
+            .map(|(_, t)| t.data().len() as u64)
+            .sum()
+    }
+}
+
+fn expect_shape(name: &str, got: &[usize], want: &[usize]) -> Result<()> {
+    if got != want {
+        bail!("tensor `{name}` has shape {got:?}, expected {want:?}");
+    }
+    Ok(())
+}
+
+fn meta(format: &str) -> HashMap<String, String> {
+    HashMap::from([("format".to_string(), format.to_string())])
+}
+
+fn grasp_shape(np: usize) -> Vec<usize> {
+    vec![np, NUM_VIEWS, NUM_ANGLES, NUM_DEPTHS]
+}
+
+/// Writes an object's dense labels (`econgrasp-dense-v1`).
+pub fn write_dense(path: &Path, l: &DenseLabels) -> Result<()> {
+    let np = l.num_points();
+    let pts: Vec<f32> = l.points.iter().flatten().copied().collect();
+    let scores: Vec<u8> = l
+        .scores
+        .iter()
+        .map(|&m| if m > 0.0 { (m * 10.0).round() as u8 } else { 0 })
+        .collect();
+    let widths: Vec<u16> = l
+        .widths
+        .iter()
+        .map(|&w| {
+            (w / crate::dense::WIDTH_UNIT)
+                .round()
+                .clamp(0.0, u16::MAX as f32) as u16
+        })
+        .collect();
+    write_tensors(
+        path,
+        &[
+            OwnedTensor::f32("points", vec![np, 3], &pts),
+            OwnedTensor::u8("scores", grasp_shape(np), scores),
+            OwnedTensor::u16("widths", grasp_shape(np), &widths),
+        ],
+        meta("econgrasp-dense-v1"),
+    )
+}
+
+/// Reads an object's dense labels.
+pub fn read_dense(path: &Path) -> Result<DenseLabels> {
+    let f = TensorFile::open(path)?;
+    read_dense_from(&f).with_context(|| format!("reading dense labels {}", path.display()))
+}
+
+fn read_dense_from(f: &TensorFile) -> Result<DenseLabels> {
+    let (ps, pts) = f.f32("points")?;
+    if ps.len() != 2 || ps[1] != 3 {
+        bail!("tensor `points` has shape {ps:?}, expected [Np, 3]");
+    }
+    let np = ps[0];
+    let (ss, s) = f.u8("scores")?;
+    expect_shape("scores", &ss, &grasp_shape(np))?;
+    let (ws, w) = f.u16("widths")?;
+    expect_shape("widths", &ws, &grasp_shape(np))?;
+    debug_assert_eq!(s.len(), np * GRASPS_PER_POINT);
+    Ok(DenseLabels {
+        points: pts.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        scores: s
+            .iter()
+            .map(|&k| {
+                if k == 0 {
+                    -1.0
+                } else {
+                    crate::dense::mu_of_class(k as usize)
+                }
+            })
+            .collect(),
+        widths: w
+            .iter()
+            .map(|&x| x as f32 * crate::dense::WIDTH_UNIT)
+            .collect(),
+    })
+}
+
+/// Writes a scene's dense collision tables (`econgrasp-collision-v1`).
+pub fn write_collision(path: &Path, per_object: &[SceneCollision]) -> Result<()> {
+    let t: Vec<OwnedTensor> = per_object
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            OwnedTensor::bool(
+                &format!("obj_{i:03}"),
+                grasp_shape(c.len() / GRASPS_PER_POINT),
+                c,
+            )
+        })
+        .collect();
+    write_tensors(path, &t, meta("econgrasp-collision-v1"))
+}
+
+/// Writes a scene's economic labels (`econgrasp-economic-v1`).
+pub fn write_economic(path: &Path, e: &EconomicLabels) -> Result<()> {
+    let np = e.num_points();
+    let pts: Vec<f32> = e.points.iter().flatten().copied().collect();
+    let sv = vec![np, NUM_VIEWS];
+    write_tensors(
+        path,
+        &[
+            OwnedTensor::f32("points", vec![np, 3], &pts),
+            OwnedTensor::u8("rotations", sv.clone(), e.rotations.clone()),
+            OwnedTensor::u8("depth", sv.clone(), e.depth.clone()),
+            OwnedTensor::u8("scores", sv.clone(), e.scores.clone()),
+            OwnedTensor::u8("widths", sv.clone(), e.widths.clone()),
+            OwnedTensor::u8("pointid", vec![np], e.pointid.clone()),
+            OwnedTensor::f32("vgraspness", sv.clone(), &e.vgraspness),
+            OwnedTensor::u16("topview", sv, &e.topview),
+        ],
+        meta("econgrasp-economic-v1"),
+    )
+}
+
+/// Reads a scene's economic labels.
+pub fn read_economic(path: &Path) -> Result<EconomicLabels> {
+    let f = TensorFile::open(path)?;
+    (|| {
+        let (ps, pts) = f.f32("points")?;
+        if ps.len() != 2 || ps[1] != 3 {
+            bail!("tensor `points` has shape {ps:?}, expected [Np, 3]");
+        }
+        let np = ps[0];
+        let sv = [np, NUM_VIEWS];
+        let u8t = |n: &str| -> Result<Vec<u8>> {
+            let (s, v) = f.u8(n)?;
+            expect_shape(n, &s, &sv)?;
+            Ok(v)
+        };
+        let (s, pointid) = f.u8("pointid")?;
+        expect_shape("pointid", &s, &[np])?;
+        let (s, vgraspness) = f.f32("vgraspness")?;
+        expect_shape("vgraspness", &s, &sv)?;
+        let (s, topview) = f.u16("topview")?;
+        expect_shape("topview", &s, &sv)?;
+        Ok(EconomicLabels {
+            points: pts.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            rotations: u8t("rotations")?,
+            depth: u8t("depth")?,
+            scores: u8t("scores")?,
+            widths: u8t("widths")?,
+            pointid,
+            vgraspness,
+            topview,
+        })
+    })()
+    .with_context(|| format!("reading economic labels {}", path.display()))
+}
 
 #[derive(clap::Args)]
 pub struct LabelsArgs {}
 
 pub fn run_labels(_a: LabelsArgs) -> anyhow::Result<()> {
     anyhow::bail!("`exporter labels` is not implemented yet")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dense_round_trip() {
+        let np = 2;
+        let mut l = DenseLabels {
+            points: vec![[0.1, 0.2, 0.3], [-0.1, 0.0, 0.5]],
+            scores: vec![-1.0; np * GRASPS_PER_POINT],
+            widths: vec![0.0; np * GRASPS_PER_POINT],
+        };
+        for i in 0..l.scores.len() {
+            if i % 3 == 0 {
+                l.scores[i] = crate::dense::mu_of_class(1 + i % 10);
+                l.widths[i] = (i % 1000) as f32 * 1e-4;
+            }
+        }
+        l.widths = l
+            .widths
+            .iter()
+            .map(|w| (w / crate::dense::WIDTH_UNIT).round() * crate::dense::WIDTH_UNIT)
+            .collect();
+        let dir = std::env::temp_dir().join(format!("econgrasp-dense-rt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("a.safetensors");
+        write_dense(&p, &l).unwrap();
+        let r = read_dense(&p).unwrap();
+        assert_eq!(r.points, l.points);
+        assert_eq!(r.scores, l.scores);
+        for (a, b) in r.widths.iter().zip(&l.widths) {
+            assert!((a - b).abs() < 1e-7);
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
