@@ -753,11 +753,9 @@ mod tests {
                 let mx = logits.iter().cloned().fold(f64::MIN, f64::max);
                 let e: Vec<f64> = logits.iter().map(|l| (l - mx).exp()).collect();
                 let z: f64 = e.iter().sum();
-                for j in 0..len {
-                    let vj = r(&vn, j);
-                    for c in 0..d {
-                        ctx[(g * len + i) * d + c] += (e[j] / z * vj[c] as f64) as f32;
-                    }
+                for c in 0..d {
+                    let sum: f64 = (0..len).map(|j| e[j] / z * r(&vn, j)[c] as f64).sum();
+                    ctx[(g * len + i) * d + c] = sum as f32;
                 }
             }
         }
