@@ -176,6 +176,103 @@ mod backbone_golden {
     }
 }
 
+mod model_format_cli {
+    //! `runtime inspect` on a good file and on broken ones (the binary, spawned).
+    use econgrasp_runtime::model_format::{
+        model_bytes, new_header, test_weights, ArchConfig, Quantization,
+    };
+    use std::path::PathBuf;
+    use std::process::Command;
+
+    fn dir() -> PathBuf {
+        let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("model_format_cli");
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn inspect(path: &std::path::Path, json: bool) -> (i32, String, String) {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_runtime"));
+        c.arg("inspect").arg(path);
+        if json {
+            c.arg("--json");
+        }
+        let o = c.output().unwrap();
+        (
+            o.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    }
+
+    #[test]
+    fn inspect_accepts_good_and_refuses_broken_files() {
+        let d = dir();
+        let (bytes, rep) = model_bytes(
+            &new_header("edge", &ArchConfig::edge(), Quantization::Int8PerChannel),
+            &mut test_weights,
+        )
+        .unwrap();
+        let good = d.join("edge-int8.safetensors");
+        std::fs::write(&good, &bytes).unwrap();
+
+        let (code, out, err) = inspect(&good, true);
+        assert_eq!(code, 0, "{err}");
+        let j: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(j["preset"], "edge");
+        assert_eq!(j["quantization"], "int8-per-channel-symmetric");
+        assert_eq!(j["format_version"], 1);
+        assert_eq!(j["bytes"], bytes.len());
+        assert_eq!(j["tensors"], rep.tensors);
+        assert_eq!(j["stored_parameters"], rep.stored_parameters);
+        assert_eq!(j["arch"]["num_seeds"], 256);
+        assert_eq!(
+            j["trainable_parameters"],
+            econgrasp_runtime::model_format::arch::unfolded_params(&ArchConfig::edge())
+        );
+        // Data bytes by dtype plus the 8-byte length and the header make up the file.
+        let by = &j["bytes_by_dtype"];
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+        assert_eq!(
+            by["I8"].as_u64().unwrap() + by["F32"].as_u64().unwrap() + 8 + header,
+            bytes.len() as u64
+        );
+        // Same through --model, as text.
+        let o = Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .args(["inspect", "--model"])
+            .arg(&good)
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        let text = String::from_utf8_lossy(&o.stdout);
+        assert!(text.contains("valid econgrasp model"));
+        assert!(text.contains("int8-per-channel-symmetric"));
+
+        let cases: [(&str, Vec<u8>, &str); 4] = [
+            ("empty", Vec::new(), "empty file"),
+            ("truncated", bytes[..bytes.len() * 2 / 3].to_vec(), "truncated file"),
+            (
+                "garbage",
+                (0..10_000u32)
+                    .map(|i| (i.wrapping_mul(2654435761) >> 7) as u8)
+                    .collect(),
+                "not a safetensors model file",
+            ),
+            ("header-only", bytes[..40].to_vec(), "truncated file"),
+        ];
+        for (name, data, want) in cases {
+            let p = d.join(format!("{name}.safetensors"));
+            std::fs::write(&p, &data).unwrap();
+            let (code, out, err) = inspect(&p, false);
+            assert_eq!(code, 2, "{name}: {out} {err}");
+            assert!(err.contains(want), "{name}: {err}");
+            assert!(!err.contains("panicked"), "{name}: {err}");
+        }
+        let (code, _, err) = inspect(&d.join("does-not-exist.safetensors"), false);
+        assert_eq!(code, 2);
+        assert!(err.contains("cannot open"), "{err}");
+    }
+}
+
 /// The heads against EconomicGrasp's own head modules and `pred_decode`
 /// (`shared/fixtures/eg_heads_golden.safetensors`, README there), and FPS against its seeds.
 mod heads_golden {
