@@ -780,6 +780,35 @@ mod tests {
     }
 
     #[test]
+    fn graspable_head_and_seed_mask() {
+        let cfg = ArchConfig::edge();
+        let heads = Heads::new(&cfg, &mut Hashed(2)).unwrap();
+        let mut ws = HeadsWorkspace::new(&cfg, 8);
+        let f = cfg.feat_dim;
+        let feat: Vec<f32> = crate::golden::uniform(5, 8 * f)
+            .iter()
+            .map(|&v| 3.0 * v as f32)
+            .collect();
+        heads.graspable(&mut ws, &feat, 8).unwrap();
+        assert_eq!(ws.graspable_rows(), 8);
+        let want = naive_linear(&feat, &heads.graspable);
+        for i in 0..8 {
+            let r = &want[i * 3..i * 3 + 3];
+            for (a, b) in ws.graspable[i * 3..i * 3 + 3].iter().zip(r) {
+                assert!((a - b).abs() < 1e-4);
+            }
+            let mask = r[1] > r[0] && r[2] > cfg.graspness_threshold;
+            assert_eq!(heads.is_graspable(&ws, i), mask);
+        }
+        // Ties in objectness go to class 0 (not graspable), like torch.argmax.
+        ws.graspable[..3].copy_from_slice(&[1.0, 1.0, 5.0]);
+        assert!(!heads.is_graspable(&ws, 0));
+        ws.graspable[..3].copy_from_slice(&[0.0, 1.0, 0.1]);
+        assert!(!heads.is_graspable(&ws, 0));
+        assert!(heads.graspable(&mut ws, &vec![0.0; 9 * f], 9).is_err());
+    }
+
+    #[test]
     fn argmax_takes_the_first_maximum() {
         assert_eq!(argmax(&[1.0, 3.0, 3.0, 2.0]), 1);
         assert_eq!(argmax(&[5.0]), 0);
