@@ -1,8 +1,0 @@
-//! (to be written)
-
-#[derive(clap::Args)]
-pub struct Args {}
-
-pub fn run(_a: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`exporter graspnet` is not implemented yet")
-}
