@@ -19,7 +19,7 @@ use crate::kernel_map::{CoordHierarchy, KernelMap};
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerSpec, WeightSource};
 use crate::nn::Dense;
-use crate::sparse_conv::{add_relu, SparseConv};
+use crate::sparse_conv::{add_relu, OnesInputConv, SparseConv};
 use crate::voxel::VoxelError;
 
 /// Coordinate levels: strides 1, 2, 4, 8, 16.
@@ -149,7 +149,8 @@ pub struct Backbone {
     stem_kernel: usize,
     /// Width of each stage (checked against the workspace's).
     widths: [usize; 10],
-    stem: SparseConv,
+    /// The input features are all ones (occupancy), so the stem needs no GEMM.
+    stem: OnesInputConv,
     /// conv1p1s2 … conv4p8s2.
     down: [SparseConv; 4],
     /// block1 … block4.
@@ -164,7 +165,8 @@ pub struct Backbone {
 impl Backbone {
     /// Requests every `backbone.*` layer of `cfg` from `src` (names as in `model_format::layers`).
     pub fn new(cfg: &ArchConfig, src: &mut dyn WeightSource) -> Result<Backbone, FormatError> {
-        let stem = sparse(cfg, src, "backbone.conv0p1s1")?;
+        let (spec, w, b) = request(cfg, src, "backbone.conv0p1s1")?;
+        let stem = OnesInputConv::new(&spec, &w, b)?;
         let d = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
         let u = ["convtr4p16s2", "convtr5p8s2", "convtr6p4s2", "convtr7p2s2"];
         let mut down = Vec::with_capacity(4);
@@ -231,12 +233,9 @@ impl Backbone {
         } = ws;
         let n = |l: usize| maps.level(l).len();
 
-        // Stem.
-        let ones = &mut t_down[..n(0) * self.stem.cin()];
-        ones.fill(1.0);
+        // Stem, on all-ones input features.
         let stem_map = maps.submanifold(0, self.stem_kernel);
-        self.stem
-            .forward(stem_map, ones, &mut stages[0], n(0), true, scratch);
+        self.stem.forward(stem_map, &mut stages[0], n(0), true);
         clock.lap(timings);
 
         // Encoder: stage i + 1 = block(i+1)(relu(down_i(stage i))).
@@ -344,7 +343,7 @@ impl BackboneWorkspace {
         let skips = [p[2], p[1], p[0], i0];
         let max_cat = (0..4).map(|i| p[4 + i] + skips[i]).max().unwrap();
         let max_plane = *p.iter().max().unwrap();
-        let max_ch = max_cat.max(max_plane).max(i0).max(cfg.in_channels);
+        let max_ch = max_cat.max(max_plane).max(i0);
         // Zeroed allocations: pages not touched by a frame are never committed.
         let buf = |c: usize| vec![0f32; max_voxels * c];
         let mut subm = vec![(0, cfg.stem_kernel)];
@@ -353,7 +352,7 @@ impl BackboneWorkspace {
             maps: CoordHierarchy::new(LEVELS, max_voxels, &subm),
             stages: widths.map(buf),
             widths,
-            t_down: buf(max_plane.max(i0).max(cfg.in_channels)),
+            t_down: buf(max_plane.max(i0)),
             t_up: buf(max_plane),
             cat: buf(max_cat),
             tmp: buf(max_plane),

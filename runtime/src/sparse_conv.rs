@@ -25,50 +25,21 @@ impl SparseConv {
     /// From a `[kvol, cin, cout]` weight (int8 scales per output channel, `[cout]` shared by
     /// all offsets or `[kvol, cout]`) and its bias `[cout]`.
     pub fn new(spec: &LayerSpec, w: &Weights, bias: Vec<f32>) -> Result<Self, FormatError> {
-        let bad = |reason: String| FormatError::Tensor {
-            name: format!("{}.weight", spec.name),
-            reason,
-        };
-        if !matches!(
-            spec.kind,
-            LayerKind::Sparse { .. } | LayerKind::SparseTransposed
-        ) {
-            return Err(bad(format!("{:?} is not a sparse convolution", spec.kind)));
-        }
+        check(spec, w, &bias)?;
         let (kvol, cin, cout) = (spec.kvol(), spec.cin, spec.cout);
         let m = cin * cout;
         let w = match w {
-            Weights::F32(v) if v.len() == kvol * m => v
+            Weights::F32(v) => v
                 .chunks_exact(m)
                 .map(|c| PackedMatrix::from_f32(cin, cout, c))
                 .collect(),
-            Weights::I8 { q, scale }
-                if q.len() == kvol * m && (scale.len() == cout || scale.len() == kvol * cout) =>
-            {
-                (0..kvol)
-                    .map(|k| {
-                        let s = if scale.len() == cout {
-                            &scale[..]
-                        } else {
-                            &scale[k * cout..(k + 1) * cout]
-                        };
-                        PackedMatrix::from_i8(cin, cout, &q[k * m..(k + 1) * m], s)
-                    })
-                    .collect()
-            }
-            _ => {
-                return Err(bad(format!(
-                    "expected {kvol}×{cin}×{cout} values (and {cout} or {} scales for int8)",
-                    kvol * cout
-                )))
-            }
+            Weights::I8 { q, scale } => (0..kvol)
+                .map(|k| {
+                    let s = &scale[offset_scales(scale.len(), k, cout)];
+                    PackedMatrix::from_i8(cin, cout, &q[k * m..(k + 1) * m], s)
+                })
+                .collect(),
         };
-        if bias.len() != cout {
-            return Err(FormatError::Tensor {
-                name: format!("{}.bias", spec.name),
-                reason: format!("expected {cout} values, got {}", bias.len()),
-            });
-        }
         Ok(SparseConv { cin, cout, w, bias })
     }
 
@@ -136,6 +107,112 @@ impl SparseConv {
         for (i, o) in inp.chunks(CHUNK).zip(out.chunks(CHUNK)) {
             self.w[w].gather_matmul_scatter_add(x, i, o, y, s);
         }
+    }
+}
+
+/// Checks a sparse layer's weight `[kvol, cin, cout]` (int8 scales `[cout]` shared by all
+/// offsets, or `[kvol, cout]`) and bias `[cout]`.
+fn check(spec: &LayerSpec, w: &Weights, bias: &[f32]) -> Result<(), FormatError> {
+    let bad = |reason: String| FormatError::Tensor {
+        name: format!("{}.weight", spec.name),
+        reason,
+    };
+    if !matches!(
+        spec.kind,
+        LayerKind::Sparse { .. } | LayerKind::SparseTransposed
+    ) {
+        return Err(bad(format!("{:?} is not a sparse convolution", spec.kind)));
+    }
+    let (kvol, cout) = (spec.kvol(), spec.cout);
+    let n = kvol * spec.cin * cout;
+    let ok = match w {
+        Weights::F32(v) => v.len() == n,
+        Weights::I8 { q, scale } => {
+            q.len() == n && (scale.len() == cout || scale.len() == kvol * cout)
+        }
+    };
+    if !ok {
+        return Err(bad(format!(
+            "expected {kvol}×{}×{cout} values (and {cout} or {} scales for int8)",
+            spec.cin,
+            kvol * cout
+        )));
+    }
+    if bias.len() != cout {
+        return Err(FormatError::Tensor {
+            name: format!("{}.bias", spec.name),
+            reason: format!("expected {cout} values, got {}", bias.len()),
+        });
+    }
+    Ok(())
+}
+
+/// The int8 scales of offset `k` within a scale vector of length `len`.
+fn offset_scales(len: usize, k: usize, cout: usize) -> std::ops::Range<usize> {
+    if len == cout {
+        0..cout
+    } else {
+        k * cout..(k + 1) * cout
+    }
+}
+
+/// A sparse convolution fed all-ones features (the stem: only occupancy goes in). `1·W[w]` is
+/// the column sum of `W[w]`, so each output is the sum of one row per present neighbour: no
+/// gather and no GEMM, whatever `cin` is.
+#[derive(Debug, Clone)]
+pub struct OnesInputConv {
+    cout: usize,
+    /// `[kvol, cout]`: column sums of each offset's matrix.
+    rows: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl OnesInputConv {
+    pub fn new(spec: &LayerSpec, w: &Weights, bias: Vec<f32>) -> Result<Self, FormatError> {
+        check(spec, w, &bias)?;
+        let (kvol, cin, cout) = (spec.kvol(), spec.cin, spec.cout);
+        let mut rows = vec![0f32; kvol * cout];
+        for k in 0..kvol {
+            for i in 0..cin {
+                for o in 0..cout {
+                    let at = (k * cin + i) * cout + o;
+                    rows[k * cout + o] += match w {
+                        Weights::F32(v) => v[at],
+                        Weights::I8 { q, scale } => {
+                            q[at] as f32 * scale[offset_scales(scale.len(), k, cout)][o]
+                        }
+                    };
+                }
+            }
+        }
+        Ok(OnesInputConv { cout, rows, bias })
+    }
+
+    pub fn cout(&self) -> usize {
+        self.cout
+    }
+
+    /// `y[n_out, cout] = Σ_w colsum(W[w]) over each output's present neighbours + bias`.
+    pub fn forward(&self, map: &KernelMap, y: &mut [f32], n_out: usize, relu: bool) {
+        let c = self.cout;
+        let y = &mut y[..n_out * c];
+        match map.identity_centre() {
+            Some(w) => y
+                .chunks_exact_mut(c)
+                .for_each(|r| r.copy_from_slice(&self.rows[w * c..(w + 1) * c])),
+            None => y.fill(0.0),
+        }
+        for w in 0..map.kvol() {
+            let row = &self.rows[w * c..(w + 1) * c];
+            for &o in map.pairs(w).1 {
+                let o = o as usize;
+                y[o * c..(o + 1) * c]
+                    .iter_mut()
+                    .zip(row)
+                    .for_each(|(v, r)| *v += r);
+            }
+        }
+        bias_relu(y, &self.bias, relu);
     }
 }
 
@@ -351,6 +428,24 @@ mod tests {
             }
             close(&y, &want);
         }
+    }
+
+    #[test]
+    fn ones_input_conv_equals_the_general_one() {
+        let mut h = CoordHierarchy::new(1, 400, &[(0, 5)]);
+        h.build(&coords()).unwrap();
+        let (n, cin, cout) = (h.level(0).len(), 3, 8);
+        let s = spec(LayerKind::Sparse { k: 5, stride: 1 }, cin, cout);
+        let w = rand_vec(125 * cin * cout, 40);
+        let bias = rand_vec(cout, 41);
+        let general = SparseConv::new(&s, &Weights::F32(w.clone()), bias.clone()).unwrap();
+        let ones = OnesInputConv::new(&s, &Weights::F32(w), bias).unwrap();
+        let mut scratch = vec![0f32; general.scratch_len()];
+        let (mut a, mut b) = (vec![0f32; n * cout], vec![0f32; n * cout]);
+        let map = h.submanifold(0, 5);
+        general.forward(map, &vec![1.0; n * cin], &mut a, n, true, &mut scratch);
+        ones.forward(map, &mut b, n, true);
+        close(&a, &b);
     }
 
     #[test]
