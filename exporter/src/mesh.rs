@@ -893,6 +893,18 @@ pub mod procedural {
     }
 }
 
+/// Scale of the collision shapes of an [`Object`]. parry3d 0.31's GJK works with absolute
+/// tolerances (about 1e-6) that make triangle–triangle and hull–hull answers wrong by millimetres
+/// on metre-sized objects (seen: two triangles 0.8 mm apart reported intersecting, two hulls
+/// 2 mm apart reported 7.9 mm apart); at ×100 (centimetres) the answers are stable. Intersection
+/// tests use shapes and pose translations multiplied by this factor ([`scaled_pose`]).
+pub const COLLISION_SCALE: f32 = 100.0;
+
+/// A pose with its translation multiplied by [`COLLISION_SCALE`], for the collision shapes.
+pub fn scaled_pose(p: &Pose) -> Pose {
+    Pose::from_parts(p.translation * COLLISION_SCALE, p.rotation)
+}
+
 /// An object ready for scenes: its mesh, the parry3d shapes, the centre of mass and the stable
 /// resting poses, all computed once.
 #[derive(Clone)]
@@ -904,8 +916,11 @@ pub struct Object {
     pub mesh: Mesh,
     /// Triangle mesh for ray casts and exact intersection tests.
     pub shape: TriMesh,
-    /// Convex hull (a support-map shape: GJK tests, containment included).
-    pub hull: ConvexPolyhedron,
+    /// The triangle mesh scaled by [`COLLISION_SCALE`], for intersection tests.
+    pub collision_shape: TriMesh,
+    /// Convex hull scaled by [`COLLISION_SCALE`] (a support-map shape: GJK tests, containment
+    /// included).
+    pub collision_hull: ConvexPolyhedron,
     pub center_of_mass: [f32; 3],
     /// Most probable first; never empty.
     pub stable_poses: Vec<StablePose>,
@@ -925,8 +940,17 @@ impl Object {
     pub fn new(name: impl Into<String>, mesh: Mesh) -> Result<Object> {
         let name = name.into();
         let shape = mesh.to_trimesh().with_context(|| name.clone())?;
-        let pts: Vec<Vector> = mesh.vertices.iter().map(|&p| v3(p)).collect();
-        let hull = ConvexPolyhedron::from_convex_hull(&pts)
+        let scaled = Mesh {
+            vertices: mesh
+                .vertices
+                .iter()
+                .map(|p| p.map(|x| x * COLLISION_SCALE))
+                .collect(),
+            triangles: mesh.triangles.clone(),
+        };
+        let collision_shape = scaled.to_trimesh().with_context(|| name.clone())?;
+        let pts: Vec<Vector> = scaled.vertices.iter().map(|&p| v3(p)).collect();
+        let collision_hull = ConvexPolyhedron::from_convex_hull(&pts)
             .with_context(|| format!("{name}: degenerate convex hull"))?;
         let center_of_mass = mesh.center_of_mass();
         let stable_poses = stable::stable_poses(&mesh, center_of_mass)
@@ -936,7 +960,8 @@ impl Object {
             path: None,
             mesh,
             shape,
-            hull,
+            collision_shape,
+            collision_hull,
             center_of_mass,
             stable_poses,
         })

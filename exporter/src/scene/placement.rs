@@ -2,7 +2,7 @@
 //! random position in the workspace, retried until the object touches no earlier one.
 
 use super::rng::Rng;
-use crate::mesh::{Object, ObjectSet};
+use crate::mesh::{scaled_pose, Object, ObjectSet, COLLISION_SCALE};
 use parry3d::bounding_volume::BoundingVolume;
 use parry3d::math::{Pose, Rotation, Vector};
 use parry3d::query;
@@ -34,28 +34,40 @@ pub struct PlacedObject {
     pub pose: Pose,
 }
 
-/// Whether two posed objects interpenetrate: their hulls overlap and either their surfaces
-/// cross or one's centre of mass is inside the other's hull (catches full containment).
+/// Whether two posed objects (object → table poses, metres) interpenetrate: their hulls
+/// overlap and either their surfaces cross or one's centre of mass is inside the other's hull
+/// (catches full containment). Tested on the scaled collision shapes (see
+/// [`crate::mesh::COLLISION_SCALE`]).
 pub fn objects_intersect(a: &Object, pa: &Pose, b: &Object, pb: &Pose) -> bool {
     if !a.shape.aabb(pa).intersects(&b.shape.aabb(pb)) {
         return false;
     }
-    let hulls = query::intersection_test(pa, &a.hull, pb, &b.hull)
+    let (sa, sb) = (scaled_pose(pa), scaled_pose(pb));
+    let hulls = query::intersection_test(&sa, &a.collision_hull, &sb, &b.collision_hull)
         .map(|r| r.intersecting)
         .unwrap_or(true);
     if !hulls {
         return false;
     }
-    let surfaces = query::intersection_test(pa, &a.shape, pb, &b.shape)
-        .map(|r| r.intersecting)
-        .unwrap_or(true);
-    if surfaces {
+    if surfaces_intersect(a, pa, b, pb) {
         return true;
     }
     use parry3d::query::PointQuery;
-    let ca = pa * Vector::from_array(a.center_of_mass);
-    let cb = pb * Vector::from_array(b.center_of_mass);
-    b.hull.contains_point(pb, ca) || a.hull.contains_point(pa, cb)
+    let ca = sa * (Vector::from_array(a.center_of_mass) * COLLISION_SCALE);
+    let cb = sb * (Vector::from_array(b.center_of_mass) * COLLISION_SCALE);
+    b.collision_hull.contains_point(&sb, ca) || a.collision_hull.contains_point(&sa, cb)
+}
+
+/// Whether the two objects' triangle surfaces cross (poses in metres).
+pub fn surfaces_intersect(a: &Object, pa: &Pose, b: &Object, pb: &Pose) -> bool {
+    query::intersection_test(
+        &scaled_pose(pa),
+        &a.collision_shape,
+        &scaled_pose(pb),
+        &b.collision_shape,
+    )
+    .map(|r| r.intersecting)
+    .unwrap_or(true)
 }
 
 /// Places `chosen` objects (indices into `set`) in order; an object that finds no free spot in
