@@ -495,6 +495,11 @@ mod tests {
         for (x, y) in alone.iter().zip(&y[2 * f..3 * f]) {
             assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0));
         }
+        let m = crate::voxel::MAX_ABS_COORD;
+        let y = b
+            .forward(&mut ws, &[[-m, -m, -m], [m, m, m], [m, -m, 0]])
+            .unwrap();
+        assert!(y.iter().all(|v| v.is_finite()));
         assert!(b.forward(&mut ws, &[]).unwrap().is_empty());
         assert!(b.forward(&mut ws, &[[0; 3]; 17]).is_err());
         assert!(b.forward(&mut ws, &[[0; 3], [0; 3]]).is_err());

@@ -196,7 +196,7 @@ impl Grid {
             }
         }
         let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64) + 1 + 2 * pad as i64);
-        if dims[0] * dims[1] * dims[2] > self.cells.len() as i64 {
+        if dims.iter().map(|&d| d as i128).product::<i128>() > self.cells.len() as i128 {
             return false;
         }
         self.sy = dims[0];
