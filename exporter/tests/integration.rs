@@ -349,3 +349,320 @@ mod scenes {
         }
     }
 }
+
+/// The GraspNet-1Billion layout: MAT/NPY/NPZ/XML/PNG readers and writers, and the economic
+/// labels of fixtures/graspnet_mini against the output of the paper's own generate_economic.py.
+mod graspnet_layout {
+    use econgrasp_exporter::economic::{self, SceneCollisionRef};
+    use econgrasp_exporter::graspnet::{self, mat, Camera, Frame, GraspNetScene, Meta, ObjectPose};
+    use econgrasp_exporter::labels::{DenseLabels, EconomicLabels, GRASPS_PER_POINT, NUM_VIEWS};
+    use std::path::{Path, PathBuf};
+
+    fn shared() -> Option<PathBuf> {
+        let p = PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
+            concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
+        }));
+        if p.exists() {
+            Some(p)
+        } else {
+            println!("skipped: {} not found", p.display());
+            None
+        }
+    }
+
+    fn mini() -> Option<PathBuf> {
+        let d = shared()?.join("fixtures/graspnet_mini");
+        if d.exists() {
+            Some(d)
+        } else {
+            println!("skipped: {} not found", d.display());
+            None
+        }
+    }
+
+    fn temp_dir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("econgrasp-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    /// Compares two scenes' labels field by field, naming the first difference.
+    fn assert_same(scene: u32, got: &EconomicLabels, want: &EconomicLabels) {
+        assert_eq!(got.points, want.points, "scene {scene}: points");
+        assert_eq!(got.pointid, want.pointid, "scene {scene}: pointid");
+        let fields: [(&str, &[u8], &[u8]); 4] = [
+            ("rotations", &got.rotations, &want.rotations),
+            ("depth", &got.depth, &want.depth),
+            ("scores", &got.scores, &want.scores),
+            ("widths", &got.widths, &want.widths),
+        ];
+        for (p, (g, w)) in got.topview.chunks(NUM_VIEWS).zip(want.topview.chunks(NUM_VIEWS)).enumerate() {
+            if let Some(s) = (0..NUM_VIEWS).find(|&s| g[s] != w[s]) {
+                panic!(
+                    "scene {scene}: topview of point {p} differs from slot {s}: got {:?}, want {:?}",
+                    &g[s..(s + 8).min(NUM_VIEWS)],
+                    &w[s..(s + 8).min(NUM_VIEWS)]
+                );
+            }
+        }
+        for (name, g, w) in fields {
+            if let Some(i) = (0..g.len()).find(|&i| g[i] != w[i]) {
+                panic!(
+                    "scene {scene}: {name} differs at point {} slot {}: got {}, want {}",
+                    i / NUM_VIEWS,
+                    i % NUM_VIEWS,
+                    g[i],
+                    w[i]
+                );
+            }
+            assert_eq!(g.len(), w.len());
+        }
+        assert_eq!(got.vgraspness.len(), want.vgraspness.len());
+        let worst = got
+            .vgraspness
+            .iter()
+            .zip(&want.vgraspness)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1e-6, "scene {scene}: vgraspness differs by {worst}");
+    }
+
+    #[test]
+    fn graspnet_mini_economic_labels_match_generate_economic() {
+        let Some(root) = mini() else { return };
+        let scenes = graspnet::list_scenes(&root).unwrap();
+        assert_eq!(scenes, vec![0, 1]);
+        for s in scenes {
+            let (got, ids, total) = graspnet::convert_scene(&root, s, Camera::Kinect).unwrap();
+            let want = economic::read_npz(
+                &root.join(format!("economic_grasp_label_300views/scene_{s:04}_labels.npz")),
+            )
+            .unwrap();
+            assert_eq!(
+                ids,
+                graspnet::read_object_id_list(&root.join(format!("scenes/scene_{s:04}/object_id_list.txt")))
+                    .unwrap()
+            );
+            assert!(got.num_points() < total, "pruning removed nothing");
+            assert_same(s, &got, &want);
+        }
+    }
+
+    /// The fixture's slot order is torch.topk's (libstdc++ nth_element + sort), not a stable
+    /// sort: ties among equal view graspness are common and a stable order would differ.
+    #[test]
+    fn graspnet_mini_tie_order_is_torch_topk_not_stable() {
+        let Some(root) = mini() else { return };
+        let want = economic::read_npz(&root.join("economic_grasp_label_300views/scene_0000_labels.npz"))
+            .unwrap();
+        let (mut tied_points, mut stable_differs) = (0, 0);
+        for p in 0..want.num_points() {
+            let vg = &want.vgraspness[p * NUM_VIEWS..(p + 1) * NUM_VIEWS];
+            let tv = &want.topview[p * NUM_VIEWS..(p + 1) * NUM_VIEWS];
+            let mut stable: Vec<u16> = (0..NUM_VIEWS as u16).collect();
+            stable.sort_by(|&a, &b| vg[b as usize].total_cmp(&vg[a as usize]));
+            let mut d = vg.to_vec();
+            d.sort_by(f32::total_cmp);
+            d.dedup();
+            tied_points += (d.len() < NUM_VIEWS) as usize;
+            stable_differs += (stable != tv) as usize;
+            let ours: Vec<u16> =
+                economic::stl::topk_all_desc(vg).into_iter().map(|v| v as u16).collect();
+            assert_eq!(ours, tv, "point {p}");
+        }
+        println!("scene 0: {tied_points} points with tied views, stable order differs on {stable_differs}");
+        assert!(stable_differs > 0);
+    }
+
+    #[test]
+    fn graspnet_mini_command_writes_both_formats() {
+        let Some(root) = mini() else { return };
+        let out = temp_dir("graspnet-cli");
+        graspnet::run(graspnet::Args {
+            root: root.clone(),
+            camera: Camera::Kinect,
+            scenes: Some("0..=1".into()),
+            out: out.clone(),
+            json: true,
+        })
+        .unwrap();
+        for s in [0u32, 1] {
+            let want = economic::read_npz(
+                &root.join(format!("economic_grasp_label_300views/scene_{s:04}_labels.npz")),
+            )
+            .unwrap();
+            let npz = economic::read_npz(&out.join(format!("scene_{s:04}_labels.npz"))).unwrap();
+            assert_eq!(npz, want.clone(), "npz of scene {s} (bit-exact vgraspness too)");
+            let (st, ids) =
+                economic::read_safetensors(&out.join(format!("scene_{s:04}.safetensors"))).unwrap();
+            assert_eq!(st, want);
+            assert_eq!(ids, graspnet::scene_object_order(&root, s, Camera::Kinect).unwrap());
+        }
+        std::fs::remove_dir_all(&out).ok();
+    }
+
+    #[test]
+    fn mat_reads_fixture_and_example_meta() {
+        let Some(shared) = shared() else { return };
+        let root = shared.join("fixtures/graspnet_mini");
+        if root.exists() {
+            for (s, ids) in [(0u32, vec![1u32, 6, 18]), (1, vec![52, 1])] {
+                let m = graspnet::read_meta(&root.join(format!("scenes/scene_{s:04}/kinect/meta/0000.mat")))
+                    .unwrap();
+                assert_eq!(m.cls_indexes, ids, "scene {s}");
+                assert_eq!(m.poses.len(), ids.len());
+                assert_eq!(m.factor_depth, 1000.0);
+                for p in &m.poses {
+                    // Rotation part is orthonormal.
+                    for i in 0..3 {
+                        let n: f32 = (0..3).map(|j| p[i][j] * p[i][j]).sum();
+                        assert!((n - 1.0).abs() < 1e-4, "scene {s}: pose rows {p:?}");
+                    }
+                }
+            }
+        } else {
+            println!("skipped: {} not found", root.display());
+        }
+        let ex = shared.join("data/graspnet_example/meta.mat");
+        if !ex.exists() {
+            println!("skipped: {} not found", ex.display());
+            return;
+        }
+        let f = mat::load(&ex).unwrap();
+        assert_eq!(f.get("poses").unwrap().dims, vec![3, 4, 9]);
+        let m = graspnet::read_meta(&ex).unwrap();
+        assert_eq!(m.cls_indexes, vec![1, 3, 6, 9, 23, 27, 52, 62, 39]);
+        assert_eq!(m.factor_depth, 1000.0);
+        let k = m.intrinsic;
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-6;
+        assert!(close(k[0][0], 631.54864502) && close(k[1][1], 631.20751953), "{k:?}");
+        assert!(close(k[0][2], 638.43517329) && close(k[1][2], 366.49904066), "{k:?}");
+        assert_eq!((k[2][0], k[2][1], k[2][2], k[0][1]), (0.0, 0.0, 1.0, 0.0));
+        // Objects sit in front of the camera, 0.3–1.2 m away.
+        for p in &m.poses {
+            assert!(p[2][3] > 0.3 && p[2][3] < 1.2, "{p:?}");
+        }
+    }
+
+    /// A small made-up scene: two objects, two 8×6 frames.
+    fn made_up_scene() -> (GraspNetScene, Vec<(u32, DenseLabels)>, Vec<Vec<bool>>) {
+        let ids = vec![3u32, 41];
+        let (w, h) = (8u32, 6u32);
+        let cam_k = [[631.5, 0.0, 3.5], [0.0, 631.2, 2.5], [0.0, 0.0, 1.0]];
+        let pose = |k: usize| -> [[f64; 4]; 4] {
+            let a = 0.1 * k as f64;
+            [
+                [a.cos(), -a.sin(), 0.0, 0.01 * k as f64],
+                [a.sin(), a.cos(), 0.0, -0.02],
+                [0.0, 0.0, 1.0, 0.003],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        };
+        let frames: Vec<Frame> = (0..2)
+            .map(|k| {
+                let obj = |i: usize| -> [[f64; 4]; 4] {
+                    let mut m = pose(k + 3 * i);
+                    m[2][3] = 0.6 + 0.05 * i as f64;
+                    m
+                };
+                Frame {
+                    width: w,
+                    height: h,
+                    depth: (0..w * h).map(|i| if i % 7 == 0 { 0 } else { 600 + (i * 13 + k as u32) as u16 }).collect(),
+                    label: (0..w * h).map(|i| [0u8, 4, 42][(i as usize + k) % 3]).collect(),
+                    meta: Meta {
+                        cls_indexes: ids.iter().map(|i| i + 1).collect(),
+                        poses: (0..2)
+                            .map(|i| {
+                                let m = obj(i);
+                                std::array::from_fn(|r| std::array::from_fn(|c| m[r][c] as f32))
+                            })
+                            .collect(),
+                        intrinsic: cam_k,
+                        factor_depth: 1000.0,
+                    },
+                    annotation: (0..2).map(|i| ObjectPose::from_matrix(ids[i], &obj(i))).collect(),
+                }
+            })
+            .collect();
+        let scene = GraspNetScene {
+            scene_id: 7,
+            camera: Camera::Realsense,
+            object_ids: ids.clone(),
+            cam_k,
+            camera_poses: (0..2).map(pose).collect(),
+            cam0_wrt_table: pose(5),
+            frames,
+        };
+        let mut seed = 12345u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut labels = Vec::new();
+        let mut cols = Vec::new();
+        for (i, &id) in ids.iter().enumerate() {
+            let np = 3 + i;
+            let mut l = DenseLabels::default();
+            for p in 0..np {
+                l.points.push([0.01 * p as f32, -0.02, 0.005 * i as f32]);
+            }
+            let mut c = Vec::new();
+            for _ in 0..np * GRASPS_PER_POINT {
+                let r = next();
+                l.scores.push(if r % 3 == 0 { -1.0 } else { ((1 + (r >> 8) % 10) as f64 / 10.0) as f32 });
+                l.widths.push(((r >> 20) % 140) as f32 / 1000.0);
+                c.push((r >> 40) % 5 == 0);
+            }
+            labels.push((id, l));
+            cols.push(c);
+        }
+        (scene, labels, cols)
+    }
+
+    #[test]
+    fn layout_round_trip_of_a_made_up_scene() {
+        let (scene, labels, cols) = made_up_scene();
+        let root = temp_dir("graspnet-layout");
+        graspnet::write_scene(&root, &scene).unwrap();
+        for (id, l) in &labels {
+            graspnet::write_object_labels(&root, *id, l).unwrap();
+        }
+        let refs: Vec<(usize, &[bool])> =
+            labels.iter().zip(&cols).map(|((_, l), c)| (l.num_points(), c.as_slice())).collect();
+        graspnet::write_scene_collision(&root, scene.scene_id, &refs).unwrap();
+
+        let back = graspnet::read_scene(&root, scene.scene_id, scene.camera).unwrap();
+        assert_eq!(back, scene);
+        for (id, l) in &labels {
+            assert_eq!(&graspnet::read_object_labels(&root, *id).unwrap(), l);
+        }
+        assert_eq!(graspnet::read_scene_collision(&root, scene.scene_id).unwrap(), cols);
+
+        // Economic labels through the files equal those of the structs in memory.
+        let mem: Vec<(&DenseLabels, &SceneCollisionRef)> =
+            labels.iter().zip(&cols).map(|((_, l), c)| (l, c.as_slice())).collect();
+        let want = economic::economic_labels(&mem).unwrap();
+        let (got, ids, _) =
+            graspnet::convert_scene(&root, scene.scene_id, scene.camera).unwrap();
+        assert_eq!(ids, scene.object_ids);
+        assert_eq!(got, want);
+        assert!(want.num_points() > 0);
+        std::fs::remove_dir_all(&root).ok();
+    }
+
+    #[test]
+    fn missing_or_broken_files_are_errors() {
+        let root = temp_dir("graspnet-broken");
+        assert!(graspnet::read_scene(&root, 0, Camera::Kinect).is_err());
+        assert!(graspnet::read_object_labels(&root, 0).is_err());
+        std::fs::create_dir_all(root.join("grasp_label")).unwrap();
+        std::fs::write(root.join("grasp_label/000_labels.npz"), b"not a zip").unwrap();
+        assert!(graspnet::read_object_labels(&root, 0).is_err());
+        assert!(graspnet::read_meta(Path::new("/nonexistent/meta.mat")).is_err());
+        std::fs::remove_dir_all(&root).ok();
+    }
+}
