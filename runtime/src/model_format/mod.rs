@@ -185,7 +185,7 @@ pub fn validate_arch(c: &ArchConfig) -> Result<(), FormatError> {
             )));
         }
     }
-    if c.stem_kernel == 0 || c.stem_kernel % 2 == 0 || c.stem_kernel > 9 {
+    if c.stem_kernel & 1 == 0 || c.stem_kernel > 9 {
         return Err(invalid(format!(
             "config: stem_kernel = {} (must be odd, 1..=9)",
             c.stem_kernel
@@ -661,7 +661,10 @@ fn parse_header(meta: &Option<HashMap<String, String>>) -> Result<ModelHeader, F
 /// Quantizes a `[.., cout]` row-major matrix per output channel (the last axis):
 /// `s_o = max|w_o| / 127` (1 for an all-zero column), `q = clamp(round(w / s_o), ±127)`.
 pub fn quantize_per_channel(w: &[f32], cout: usize) -> (Vec<i8>, Vec<f32>) {
-    assert!(cout > 0 && w.len() % cout == 0);
+    assert!(
+        w.len().checked_rem(cout) == Some(0),
+        "length is not a multiple of cout"
+    );
     let mut amax = vec![0f32; cout];
     for row in w.chunks_exact(cout) {
         for (m, &v) in amax.iter_mut().zip(row) {
@@ -895,15 +898,15 @@ mod tests {
         .unwrap()
     }
 
+    /// A tensor as (dtype, shape, bytes).
+    type Raw = (Dtype, Vec<usize>, Vec<u8>);
+    /// Maps each tensor (name, dtype, shape, bytes) to its replacement, or `None` to drop it.
+    type Edit<'a> = &'a mut dyn FnMut(&str, Dtype, Vec<usize>, Vec<u8>) -> Option<Raw>;
+
     /// Rewrites one tensor (or removes it) and re-serialises with the same header.
     fn rewrite(
         bytes: &[u8],
-        edit: &mut dyn FnMut(
-            &str,
-            Dtype,
-            Vec<usize>,
-            Vec<u8>,
-        ) -> Option<(Dtype, Vec<usize>, Vec<u8>)>,
+        edit: Edit<'_>,
         extra: Option<(&str, RawTensor)>,
         meta_edit: &dyn Fn(String) -> String,
     ) -> Vec<u8> {
