@@ -666,3 +666,226 @@ mod graspnet_layout {
         std::fs::remove_dir_all(&root).ok();
     }
 }
+
+/// The GraspNet AP evaluator against graspnetAPI's own verdicts (fixtures/graspnet_eval_mini) and
+/// on hand-made grasps.
+mod evaluator {
+    use econgrasp_exporter::eval::{
+        load_fixture, Evaluator, FrameEval, FrameInput, OwnedTable, RigidPose, TableRef,
+    };
+    use econgrasp_runtime::grasp::{Grasp, GRASP_LEN};
+    use std::path::PathBuf;
+
+    fn shared() -> Option<PathBuf> {
+        let p = PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
+            concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
+        }));
+        let d = p.join("fixtures/graspnet_eval_mini");
+        if d.exists() {
+            Some(d)
+        } else {
+            println!("skipped: {} not found", d.display());
+            None
+        }
+    }
+
+    struct Golden {
+        bytes: Vec<u8>,
+    }
+
+    impl Golden {
+        fn load(dir: &std::path::Path) -> Golden {
+            Golden {
+                bytes: std::fs::read(dir.join("eval_golden.safetensors")).unwrap(),
+            }
+        }
+        fn raw(&self, name: &str) -> (Vec<u8>, Vec<usize>) {
+            let st = safetensors::SafeTensors::deserialize(&self.bytes).unwrap();
+            let t = st.tensor(name).unwrap_or_else(|_| panic!("tensor {name}"));
+            (t.data().to_vec(), t.shape().to_vec())
+        }
+        fn f32s(&self, name: &str) -> Vec<f32> {
+            let (d, _) = self.raw(name);
+            d.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        }
+        fn points(&self, name: &str) -> Vec<[f32; 3]> {
+            self.f32s(name)
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect()
+        }
+        fn grasps(&self, name: &str) -> Vec<Grasp> {
+            self.f32s(name)
+                .chunks_exact(GRASP_LEN)
+                .map(|c| Grasp::from_array(c.try_into().unwrap()))
+                .collect()
+        }
+    }
+
+    const NAMES: [&str; 2] = ["box", "cylinder"];
+
+    /// The scene through the command's fixture reader (objects, poses, table points).
+    fn scene(dir: &std::path::Path) -> (Evaluator, Vec<RigidPose>, Vec<[f32; 3]>) {
+        let sc = load_fixture(dir).unwrap();
+        let names: Vec<&str> = sc.objects.iter().map(|o| o.name.as_str()).collect();
+        assert_eq!(names, NAMES);
+        let fr = &sc.frames[0];
+        let OwnedTable::CameraPoints(table) = &fr.table else {
+            panic!("fixture without table points")
+        };
+        (
+            Evaluator::new(&sc.objects).unwrap(),
+            fr.poses.clone(),
+            table.clone(),
+        )
+    }
+
+    fn run_frames(f: impl Fn(usize, &Golden, &FrameEval)) {
+        let Some(dir) = shared() else { return };
+        let g = Golden::load(&dir);
+        let (ev, poses, table) = scene(&dir);
+        for frame in 0..6 {
+            let grasps = g.grasps(&format!("frame{frame}.grasps_in"));
+            let out = ev
+                .evaluate(&FrameInput {
+                    poses: &poses,
+                    table: TableRef::CameraPoints(&table),
+                    grasps: &grasps,
+                })
+                .unwrap();
+            f(frame, &g, &out);
+        }
+    }
+
+    #[test]
+    fn golden_kept_grasps_exact() {
+        run_frames(|frame, g, out| {
+            for (i, n) in NAMES.iter().enumerate() {
+                let want = g.grasps(&format!("frame{frame}.{n}.eval_grasps"));
+                let got: Vec<Grasp> = out.per_object[i].iter().map(|v| v.grasp).collect();
+                assert_eq!(got, want, "frame {frame} {n}: kept grasps");
+            }
+        });
+    }
+
+    /// Collision-or-empty flags (exact), force-closure scores (nearly all) and precision tables
+    /// against graspnetAPI. A force-closure disagreement must be one step of the μ ladder (face
+    /// normal vs dex-net's SVD plane fit) or dex-net's linear-SDF artefact: graspnetAPI says −1 for
+    /// a grasp whose mesh contacts are exactly antipodal (α < 1°), because along a grid-aligned jaw
+    /// line the SDF is exactly linear and its quadratic zero-crossing fit returns no contact.
+    /// With those artefact verdicts replaced by graspnetAPI's, the precision tables must agree.
+    #[test]
+    fn golden_verdicts_and_precision() {
+        use econgrasp_exporter::eval::{force_closure, protocol};
+        use econgrasp_exporter::mesh::Mesh;
+        use std::cell::Cell;
+        let Some(dir) = shared() else { return };
+        let shapes: Vec<_> = NAMES
+            .iter()
+            .map(|n| {
+                Mesh::load_obj(&dir.join(format!("{n}.obj")))
+                    .unwrap()
+                    .to_trimesh()
+                    .unwrap()
+            })
+            .collect();
+        let (_, poses, _) = scene(&dir);
+        let c = |v: usize| Cell::new(v);
+        let (total, flags_ok, fc_ok, step, artefact) = (c(0), c(0), c(0), c(0), c(0));
+        let (worst_raw, worst_adj) = (Cell::new(0f32), Cell::new(0f32));
+        run_frames(|frame, g, out| {
+            let mut adjusted: Vec<(f32, f32)> = Vec::new(); // (predicted score, fc score)
+            for (i, n) in NAMES.iter().enumerate() {
+                let (flags, _) = g.raw(&format!("frame{frame}.{n}.eval_collision"));
+                let want = g.f32s(&format!("frame{frame}.{n}.eval_fc_scores"));
+                assert_eq!(out.per_object[i].len(), flags.len());
+                for (k, v) in out.per_object[i].iter().enumerate() {
+                    total.set(total.get() + 1);
+                    assert_eq!(v.masked() as u8, flags[k], "frame {frame} {n} #{k}: flag");
+                    flags_ok.set(flags_ok.get() + 1);
+                    let mut fc = v.fc_score;
+                    if (v.fc_score - want[k]).abs() < 1e-4 {
+                        fc_ok.set(fc_ok.get() + 1);
+                    } else {
+                        let alpha = force_closure::jaw_contacts(&shapes[i], &poses[i], &v.grasp)
+                            .and_then(|(a, b)| force_closure::antipodal_angle(&a, &b))
+                            .map_or(f64::NAN, f64::to_degrees);
+                        let one_step = want[k] > 0.0 && (v.fc_score - want[k]).abs() < 0.21;
+                        let is_artefact = want[k] < 0.0 && alpha < 1.0;
+                        println!(
+                            "frame {frame} {n} #{k}: force closure ours {} graspnetAPI {} \
+                             (mesh contacts α = {alpha:.2}°): {}",
+                            v.fc_score,
+                            want[k],
+                            if one_step { "one μ step" } else { "linear-SDF artefact" }
+                        );
+                        assert!(one_step || is_artefact, "unexplained disagreement");
+                        step.set(step.get() + one_step as usize);
+                        if is_artefact {
+                            artefact.set(artefact.get() + 1);
+                            fc = want[k];
+                        }
+                    }
+                    adjusted.push((v.grasp.score, fc));
+                }
+            }
+            adjusted.sort_by(|a, b| b.0.total_cmp(&a.0));
+            let adj_fc: Vec<f32> = adjusted.iter().map(|e| e.1).collect();
+            let (_, ap_adj) = protocol::average_precision(&protocol::precision_table(&adj_fc));
+            let want = g.f32s(&format!("frame{frame}.precision_at_k"));
+            let ap_ref = want.iter().sum::<f32>() / 300.0;
+            println!(
+                "frame {frame}: AP ours {:.2}, graspnetAPI {:.2}, ours with dex-net's artefact \
+                 verdicts {:.2}",
+                out.ap * 100.0,
+                ap_ref * 100.0,
+                ap_adj * 100.0
+            );
+            worst_raw.set(worst_raw.get().max((out.ap - ap_ref).abs()));
+            worst_adj.set(worst_adj.get().max((ap_adj - ap_ref).abs()));
+        });
+        if total.get() == 0 {
+            return;
+        }
+        let (t, s) = (total.get(), fc_ok.get());
+        println!(
+            "collision-or-empty flags {}/{t} exact; force-closure scores {s}/{t} agree ({:.1}%), \
+             {} one μ step apart, {} linear-SDF artefacts; worst |dAP| {:.2} points raw, {:.2} with \
+             the artefacts as graspnetAPI scores them",
+            flags_ok.get(),
+            100.0 * s as f64 / t as f64,
+            step.get(),
+            artefact.get(),
+            worst_raw.get() * 100.0,
+            worst_adj.get() * 100.0
+        );
+        assert!(s * 10 >= t * 9, "force-closure scores agree on only {s}/{t}");
+        assert!(worst_adj.get() <= 0.03, "AP differs by {} points", worst_adj.get() * 100.0);
+    }
+
+    #[test]
+    fn golden_voxel_models_match_open3d() {
+        let Some(dir) = shared() else { return };
+        let g = Golden::load(&dir);
+        for n in NAMES {
+            let dense = g.points(&format!("{n}.dense_points"));
+            let want = g.points(&format!("{n}.model_points_8mm"));
+            let ours = econgrasp_exporter::eval::protocol::voxel_down_sample(&dense, 0.008);
+            assert_eq!(ours.len(), want.len(), "{n}: voxel count");
+            for w in &want {
+                let best = ours
+                    .iter()
+                    .map(|p| {
+                        ((p.x - w[0] as f64).powi(2)
+                            + (p.y - w[1] as f64).powi(2)
+                            + (p.z - w[2] as f64).powi(2))
+                        .sqrt()
+                    })
+                    .fold(f64::MAX, f64::min);
+                assert!(best < 1e-6, "{n}: model point {w:?} not reproduced ({best})");
+            }
+        }
+    }
+}
