@@ -95,15 +95,28 @@ pub fn render_picture(
         "segmentation has {} pixels, want {n}",
         seg.len()
     );
-    // Grey scale over the 2nd..98th percentile of valid depths.
-    let mut valid: Vec<u16> = depth_mm.iter().copied().filter(|&d| d > 0).collect();
-    valid.sort_unstable();
-    let (lo, hi) = if valid.is_empty() {
-        (0.0, 1.0)
+    // Grey scale over the objects' depth range ± 15 cm (else the 2nd..98th percentile of valid
+    // depths), so the objects and the table around them get the contrast.
+    let fg: Vec<u16> = depth_mm
+        .iter()
+        .zip(seg)
+        .filter(|(&d, &s)| d > 0 && s > 0)
+        .map(|(&d, _)| d)
+        .collect();
+    let (lo, hi) = if !fg.is_empty() {
+        let a = *fg.iter().min().unwrap() as f32 - 150.0;
+        let b = *fg.iter().max().unwrap() as f32 + 150.0;
+        (a.max(0.0), b)
     } else {
-        let a = valid[valid.len() / 50] as f32;
-        let b = valid[valid.len() * 49 / 50] as f32;
-        (a, b.max(a + 1.0))
+        let mut valid: Vec<u16> = depth_mm.iter().copied().filter(|&d| d > 0).collect();
+        valid.sort_unstable();
+        if valid.is_empty() {
+            (0.0, 1.0)
+        } else {
+            let a = valid[valid.len() / 50] as f32;
+            let b = valid[valid.len() * 49 / 50] as f32;
+            (a, b.max(a + 1.0))
+        }
     };
     let mut data: Vec<[u8; 3]> = (0..n)
         .map(|i| {
