@@ -13,7 +13,11 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vect
 use serde::Deserialize;
 
 #[derive(Parser)]
-#[command(name = "controller", version, about = "Receive grasps from `runtime serve` and turn the best into a robot-frame command")]
+#[command(
+    name = "controller",
+    version,
+    about = "Receive grasps from `runtime serve` and turn the best into a robot-frame command"
+)]
 struct Args {
     /// Base service name (subscribes to NAME/grasps).
     #[arg(long)]
@@ -50,20 +54,33 @@ struct Calibration {
 }
 
 fn load_calibration(path: &PathBuf) -> Result<Isometry3<f64>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let c: Calibration = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let c: Calibration =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let rot = match (c.rotation, c.quaternion_xyzw) {
         (Some(r), None) => {
             let m = Matrix3::from_fn(|i, j| r[i][j]);
             if (m.transpose() * m - Matrix3::identity()).norm() > 1e-3 || m.determinant() < 0.0 {
-                bail!("{}: rotation is not a proper rotation matrix", path.display());
+                bail!(
+                    "{}: rotation is not a proper rotation matrix",
+                    path.display()
+                );
             }
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
         }
-        (None, Some(q)) => UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2])),
-        _ => bail!("{}: give exactly one of rotation or quaternion_xyzw", path.display()),
+        (None, Some(q)) => {
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]))
+        }
+        _ => bail!(
+            "{}: give exactly one of rotation or quaternion_xyzw",
+            path.display()
+        ),
     };
-    Ok(Isometry3::from_parts(Translation3::from(Vector3::from(c.translation)), rot))
+    Ok(Isometry3::from_parts(
+        Translation3::from(Vector3::from(c.translation)),
+        rot,
+    ))
 }
 
 /// The best grasp of a frame in the base frame.
@@ -77,7 +94,11 @@ struct Command {
 
 fn command(base_from_camera: &Isometry3<f64>, g: &Grasp) -> Command {
     let r = Matrix3::from_fn(|i, j| g.r(i, j) as f64);
-    let t = Vector3::new(g.translation[0] as f64, g.translation[1] as f64, g.translation[2] as f64);
+    let t = Vector3::new(
+        g.translation[0] as f64,
+        g.translation[1] as f64,
+        g.translation[2] as f64,
+    );
     Command {
         position: base_from_camera.transform_point(&t.into()).coords,
         rotation: base_from_camera.rotation.to_rotation_matrix().matrix() * r,
@@ -122,8 +143,14 @@ fn run(a: Args) -> Result<()> {
     };
     let node = ipc::node()?;
     let name = ipc::grasp_service(&a.service);
-    let sub = ipc::open_pubsub::<GraspFrame>(&node, &name)?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("subscriber: {e:?}"))?;
-    let listener = ipc::open_event(&node, &name)?.listener_builder().create().map_err(|e| anyhow::anyhow!("listener: {e:?}"))?;
+    let sub = ipc::open_pubsub::<GraspFrame>(&node, &name)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("subscriber: {e:?}"))?;
+    let listener = ipc::open_event(&node, &name)?
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("listener: {e:?}"))?;
     let timeout = Duration::from_secs_f64(a.timeout);
     let limit = if a.once { Some(1) } else { a.frames };
     let mut ipc_us = Vec::with_capacity(limit.unwrap_or(0));
@@ -133,14 +160,23 @@ fn run(a: Args) -> Result<()> {
     let mut silent_reported = false;
 
     'outer: loop {
-        listener.timed_wait(|_| {}, timeout.min(Duration::from_millis(200))).map_err(|e| anyhow::anyhow!("waiting: {e:?}"))?;
+        listener
+            .timed_wait(|_| {}, timeout.min(Duration::from_millis(200)))
+            .map_err(|e| anyhow::anyhow!("waiting: {e:?}"))?;
         if ipc::termination_requested(&node) {
             break;
         }
-        while let Some(sample) = sub.receive().map_err(|e| anyhow::anyhow!("receiving: {e:?}"))? {
+        while let Some(sample) = sub
+            .receive()
+            .map_err(|e| anyhow::anyhow!("receiving: {e:?}"))?
+        {
             let now = ipc::now_ns();
             let f: &GraspFrame = sample.payload();
-            if f.count as usize > ipc::MAX_FRAME_GRASPS || f.grasps[..f.count as usize].iter().any(|r| r.iter().any(|v| !v.is_finite())) {
+            if f.count as usize > ipc::MAX_FRAME_GRASPS
+                || f.grasps[..f.count as usize]
+                    .iter()
+                    .any(|r| r.iter().any(|v| !v.is_finite()))
+            {
                 eprintln!("controller: malformed grasp frame {} ignored", f.seq);
                 continue;
             }
@@ -157,19 +193,26 @@ fn run(a: Args) -> Result<()> {
                 e2e_ms.push(age_ms);
             }
             // Grasps arrive best first.
-            let best = (f.count > 0).then(|| command(&base_from_camera, &Grasp::from_array(&f.grasps[0])));
+            let best =
+                (f.count > 0).then(|| command(&base_from_camera, &Grasp::from_array(&f.grasps[0])));
             if a.once || limit.is_none() {
                 if a.json {
                     println!("{}", frame_json(f, best.as_ref(), age_ms));
                 } else if age_ms > a.max_age_ms {
-                    println!("frame {}: STALE (camera frame {:.1} ms old), not executed", f.seq, age_ms);
+                    println!(
+                        "frame {}: STALE (camera frame {:.1} ms old), not executed",
+                        f.seq, age_ms
+                    );
                 } else if let Some(c) = &best {
                     println!(
                         "frame {}: grasp at base ({:.3}, {:.3}, {:.3}) m, width {:.3} m, score {:.3}, age {:.1} ms",
                         f.seq, c.position.x, c.position.y, c.position.z, c.width, c.score, age_ms
                     );
                 } else {
-                    println!("frame {}: no grasp (status {}), age {:.1} ms", f.seq, f.status, age_ms);
+                    println!(
+                        "frame {}: no grasp (status {}), age {:.1} ms",
+                        f.seq, f.status, age_ms
+                    );
                 }
             }
             if limit.is_some_and(|l| received >= l) {
@@ -178,11 +221,17 @@ fn run(a: Args) -> Result<()> {
         }
         let quiet = last_frame.elapsed();
         if quiet > timeout && !silent_reported {
-            eprintln!("controller: runtime silent for {:.1} s", quiet.as_secs_f64());
+            eprintln!(
+                "controller: runtime silent for {:.1} s",
+                quiet.as_secs_f64()
+            );
             silent_reported = true;
         }
         if limit.is_some() && quiet.as_secs_f64() > a.give_up {
-            eprintln!("controller: giving up after {:.0} s without grasp frames", a.give_up);
+            eprintln!(
+                "controller: giving up after {:.0} s without grasp frames",
+                a.give_up
+            );
             std::process::exit(3);
         }
     }

@@ -30,6 +30,7 @@
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::prelude::*;
 
 use crate::grasp::GRASP_LEN;
@@ -57,6 +58,8 @@ pub struct PointCloudFrame {
     pub frame_id: FrameId,
     pub count: u32,
     pub _pad: u32,
+    /// The first `count` are valid; the bytes after them are unspecified (publishers need not
+    /// clear 1.5 MiB per frame) and must not be read.
     pub points: [[f32; 3]; MAX_CLOUD_POINTS],
 }
 
@@ -109,7 +112,9 @@ pub const STATUS_REFUSED: u32 = 1;
 
 /// Wall-clock nanoseconds since the Unix epoch (comparable across processes on one machine).
 pub fn now_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// Age of a stamp, saturating at zero.
@@ -154,19 +159,23 @@ pub fn grasp_service(base: &str) -> String {
 pub fn config() -> anyhow::Result<Config> {
     let mut config = Config::default();
     if let Ok(prefix) = std::env::var("ECONGRASP_IPC_PREFIX") {
-        config.global.prefix =
-            FileName::new(prefix.as_bytes()).map_err(|e| anyhow::anyhow!("bad ECONGRASP_IPC_PREFIX {prefix:?}: {e:?}"))?;
+        config.global.prefix = FileName::new(prefix.as_bytes())
+            .map_err(|e| anyhow::anyhow!("bad ECONGRASP_IPC_PREFIX {prefix:?}: {e:?}"))?;
     }
     Ok(config)
 }
 
-/// Creates this process's node.
+/// Creates this process's node and installs iceoryx2's SIGINT/SIGTERM handlers at once (they
+/// are otherwise installed lazily by the first check, and a signal before it would kill the
+/// process without cleaning up its shared memory).
 pub fn node() -> anyhow::Result<Node<ipc::Service>> {
     let config = config()?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .config(&config)
         .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))
+        .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
+    let _ = termination_requested(&node);
+    Ok(node)
 }
 
 /// Quality of service shared by every publish-subscribe service here: a small buffer that
@@ -175,8 +184,12 @@ pub fn node() -> anyhow::Result<Node<ipc::Service>> {
 pub fn open_pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
-) -> anyhow::Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
-    let service_name: ServiceName = name.try_into().map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
+) -> anyhow::Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+> {
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
         .max_publishers(4)
@@ -194,7 +207,9 @@ pub fn open_event(
     node: &Node<ipc::Service>,
     name: &str,
 ) -> anyhow::Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
-    let service_name: ServiceName = name.try_into().map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
     node.service_builder(&service_name)
         .event()
         .max_notifiers(8)
@@ -204,9 +219,42 @@ pub fn open_event(
         .map_err(|e| anyhow::anyhow!("opening event service {name:?}: {e:?}"))
 }
 
-/// Returns true when SIGINT or SIGTERM was received (checked without sleeping).
+/// Returns true when SIGINT or SIGTERM was received (checked without sleeping). The request is
+/// consumed: the caller must act on a `true`.
 pub fn termination_requested(node: &Node<ipc::Service>) -> bool {
     node.wait(Duration::ZERO).is_err()
+}
+
+/// Why [`wait`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one notification arrived (all pending ones were drained).
+    Event,
+    /// `timeout` passed without one (time for housekeeping, or a publisher that never notifies).
+    Timeout,
+    /// SIGINT or SIGTERM: shut down.
+    Terminate,
+}
+
+/// Sleeps on `listener` until a notification or `timeout` (event-driven, never busy-waiting;
+/// busy-waiting on 2 cores costs 16 ms spikes). A signal interrupts the wait; SIGINT/SIGTERM
+/// give [`Wake::Terminate`], any other signal a spurious [`Wake::Timeout`]. Allocates nothing.
+pub fn wait(
+    node: &Node<ipc::Service>,
+    listener: &Listener<ipc::Service>,
+    timeout: Duration,
+) -> anyhow::Result<Wake> {
+    let wake = match listener.timed_wait(|_| {}, timeout) {
+        Ok(0) => Wake::Timeout,
+        Ok(_) => Wake::Event,
+        Err(ListenerWaitError::InterruptSignal) => Wake::Timeout,
+        Err(e) => anyhow::bail!("waiting for notifications: {e:?}"),
+    };
+    Ok(if termination_requested(node) {
+        Wake::Terminate
+    } else {
+        wake
+    })
 }
 
 /// Percentile (0..=100) of sorted values.
@@ -224,7 +272,10 @@ mod tests {
 
     #[test]
     fn frame_ids_round_trip() {
-        assert_eq!(frame_id_str(&frame_id("camera_color_optical")), "camera_color_optical");
+        assert_eq!(
+            frame_id_str(&frame_id("camera_color_optical")),
+            "camera_color_optical"
+        );
         assert_eq!(frame_id_str(&frame_id(&"x".repeat(40))).len(), 32);
     }
 

@@ -1,6 +1,367 @@
-#[derive(clap::Args)]
-pub struct Args {}
+//! `runtime serve`: subscribe to camera frames over iceoryx2, detect, publish grasp frames.
+//!
+//! One input frame at a time, always the newest (older ones that arrived meanwhile are counted
+//! as skipped). Woken by events, never busy-waiting. Every buffer is allocated at start-up: the
+//! engine's, the depth-to-points buffer, and the shared-memory samples themselves.
+//!
+//! Per frame the loop allocates nothing: waiting, receiving, validating (a refused frame is
+//! described by [`Refusal`], not a `String`), detecting and publishing in place all use memory
+//! that exists already (measured with an `LD_PRELOAD` malloc counter, see benches/README.md).
+//! The only allocations after start-up are iceoryx2's own, in the once-a-second dead-node
+//! cleanup (it lists the node directory), and the log line of a refused frame (stderr locking).
+//!
+//! A camera or controller that crashes leaves its ports in the services; the cleanup frees them,
+//! so a restarted one reconnects (the services themselves live as long as any node uses them).
 
-pub fn run(_a: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`runtime serve` is not implemented yet")
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use econgrasp_runtime::engine::{Capacities, DetectError, DetectOptions, Engine};
+use econgrasp_runtime::grasp::GRASP_LEN;
+use econgrasp_runtime::input::{self, Intrinsics};
+use econgrasp_runtime::ipc::{
+    self, DepthFrame, GraspFrame, InputKind, PointCloudFrame, Wake, MAX_FRAME_GRASPS,
+};
+use econgrasp_runtime::model_format::Model;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model file (safetensors written by `exporter init` or training).
+    #[arg(long)]
+    model: PathBuf,
+    /// Base service name: reads NAME/cloud or NAME/depth, publishes NAME/grasps.
+    #[arg(long)]
+    service: String,
+    /// Which input service to subscribe to.
+    #[arg(long, value_enum, default_value = "cloud")]
+    input: InputKind,
+    /// Intrinsics fx,fy,cx,cy overriding those carried by depth frames.
+    #[arg(long)]
+    intrinsics: Option<Intrinsics>,
+    /// Workspace box in the camera frame: xmin,xmax,ymin,ymax,zmin,zmax (metres).
+    #[arg(long, value_parser = crate::detect::parse_workspace)]
+    workspace: Option<[f32; 6]>,
+    /// Grasps per frame (at most 256).
+    #[arg(long, default_value_t = 50)]
+    top: usize,
+    /// Apply GraspNet NMS.
+    #[arg(long)]
+    nms: bool,
+    /// Apply the model-free collision filter against the input cloud.
+    #[arg(long)]
+    collision: bool,
+    /// Stop after this many frames (default: serve until SIGINT/SIGTERM).
+    #[arg(long)]
+    max_frames: Option<u64>,
+}
+
+/// Counters reported in every grasp frame and at shutdown.
+#[derive(Default)]
+struct Stats {
+    frames: u64,
+    published: u64,
+    skipped: u64,
+    rejected: u64,
+    last_source_seq: Option<u64>,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let model = Model::load(&a.model).with_context(|| format!("loading {}", a.model.display()))?;
+    let opts = DetectOptions {
+        top_k: a.top.min(MAX_FRAME_GRASPS),
+        nms: a.nms,
+        collision: a.collision,
+        workspace: a.workspace,
+        all_seeds: false,
+    };
+    let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
+    let mut depth_points = vec![[0f32; 3]; ipc::MAX_DEPTH_PIXELS];
+
+    let node = ipc::node()?;
+    let input_name = match a.input {
+        InputKind::Cloud => ipc::cloud_service(&a.service),
+        InputKind::Depth => ipc::depth_service(&a.service),
+    };
+    let input_event = ipc::open_event(&node, &input_name)?;
+    let listener = input_event
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("listener: {e:?}"))?;
+    let grasp_name = ipc::grasp_service(&a.service);
+    let grasp_service = ipc::open_pubsub::<GraspFrame>(&node, &grasp_name)?;
+    let publisher = grasp_service
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| anyhow::anyhow!("publisher: {e:?}"))?;
+    let notifier = ipc::open_event(&node, &grasp_name)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("notifier: {e:?}"))?;
+
+    let cloud_sub = match a.input {
+        InputKind::Cloud => Some(
+            ipc::open_pubsub::<PointCloudFrame>(&node, &input_name)?
+                .subscriber_builder()
+                .create()
+                .map_err(|e| anyhow::anyhow!("subscriber: {e:?}"))?,
+        ),
+        InputKind::Depth => None,
+    };
+    let depth_sub = match a.input {
+        InputKind::Depth => Some(
+            ipc::open_pubsub::<DepthFrame>(&node, &input_name)?
+                .subscriber_builder()
+                .create()
+                .map_err(|e| anyhow::anyhow!("subscriber: {e:?}"))?,
+        ),
+        InputKind::Cloud => None,
+    };
+    eprintln!("serving {input_name} -> {grasp_name}");
+
+    let mut stats = Stats::default();
+    let mut last_cleanup = Instant::now();
+    loop {
+        // Sleep until a camera frame is announced; wake regularly for signals and housekeeping.
+        if ipc::wait(&node, &listener, Duration::from_millis(100))? == Wake::Terminate {
+            break;
+        }
+        if last_cleanup.elapsed() > Duration::from_secs(1) {
+            // A crashed camera or controller leaves its ports behind; free them so that a restarted
+            // one can connect (and so that dead subscribers do not fill `max_subscribers`).
+            node.try_cleanup_dead_nodes();
+            last_cleanup = Instant::now();
+        }
+
+        let t0 = Instant::now();
+        let handled = if let Some(sub) = &cloud_sub {
+            let Some(sample) = newest(|| sub.receive(), &mut stats)? else {
+                continue;
+            };
+            let f: &PointCloudFrame = sample.payload();
+            let verdict =
+                validate_cloud(f).and_then(|pts| engine.detect(pts).map_err(Refusal::Detect));
+            publish(
+                &publisher, &notifier, &mut stats, f.seq, f.stamp_ns, t0, verdict,
+            )?
+        } else if let Some(sub) = &depth_sub {
+            let Some(sample) = newest(|| sub.receive(), &mut stats)? else {
+                continue;
+            };
+            let f: &DepthFrame = sample.payload();
+            let verdict = validate_depth(f, a.intrinsics).and_then(|(intr, w, h)| {
+                let n = input::depth_to_points_into(
+                    &f.pixels[..w * h],
+                    w,
+                    h,
+                    &intr,
+                    f.depth_scale,
+                    None,
+                    &mut depth_points,
+                );
+                engine.detect(&depth_points[..n]).map_err(Refusal::Detect)
+            });
+            publish(
+                &publisher, &notifier, &mut stats, f.seq, f.stamp_ns, t0, verdict,
+            )?
+        } else {
+            unreachable!("one input subscriber exists")
+        };
+        if handled {
+            stats.frames += 1;
+            if a.max_frames.is_some_and(|m| stats.frames >= m) {
+                break;
+            }
+        }
+    }
+    eprintln!(
+        "served {} frames, skipped {}, rejected {}",
+        stats.frames, stats.skipped, stats.rejected
+    );
+    Ok(())
+}
+
+/// Drains the subscriber and returns only the newest sample; counts sequence gaps as skipped.
+fn newest<S: SeqStamped, E: std::fmt::Debug>(
+    mut receive: impl FnMut() -> Result<Option<S>, E>,
+    stats: &mut Stats,
+) -> Result<Option<S>> {
+    let mut last = None;
+    while let Some(s) = receive().map_err(|e| anyhow::anyhow!("receiving: {e:?}"))? {
+        last = Some(s);
+    }
+    if let Some(s) = &last {
+        let seq = s.seq();
+        if let Some(prev) = stats.last_source_seq {
+            stats.skipped += seq.saturating_sub(prev + 1);
+        }
+        stats.last_source_seq = Some(seq);
+    }
+    Ok(last)
+}
+
+trait SeqStamped {
+    fn seq(&self) -> u64;
+}
+impl SeqStamped for iceoryx2::sample::Sample<iceoryx2::service::ipc::Service, PointCloudFrame, ()> {
+    fn seq(&self) -> u64 {
+        self.payload().seq
+    }
+}
+impl SeqStamped for iceoryx2::sample::Sample<iceoryx2::service::ipc::Service, DepthFrame, ()> {
+    fn seq(&self) -> u64 {
+        self.payload().seq
+    }
+}
+
+/// Why an input frame was refused; `Display` formats it without allocating.
+#[derive(Debug)]
+enum Refusal {
+    CountOverCapacity { seq: u64, count: u32 },
+    NonFinite { seq: u64, index: usize },
+    DepthSize { seq: u64, width: u32, height: u32 },
+    DepthScale { seq: u64, scale: f32 },
+    Intrinsics { seq: u64, intr: Intrinsics },
+    Detect(DetectError),
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Refusal::CountOverCapacity { seq, count } => {
+                write!(
+                    f,
+                    "cloud frame {seq}: count {count} exceeds {}",
+                    ipc::MAX_CLOUD_POINTS
+                )
+            }
+            Refusal::NonFinite { seq, index } => {
+                write!(f, "cloud frame {seq}: point {index} is not finite")
+            }
+            Refusal::DepthSize { seq, width, height } => write!(
+                f,
+                "depth frame {seq}: size {width}x{height} outside 1..={} x 1..={}",
+                ipc::MAX_DEPTH_WIDTH,
+                ipc::MAX_DEPTH_HEIGHT
+            ),
+            Refusal::DepthScale { seq, scale } => {
+                write!(f, "depth frame {seq}: depth scale {scale} must be positive")
+            }
+            Refusal::Intrinsics { seq, intr } => {
+                write!(f, "depth frame {seq}: implausible intrinsics {intr:?}")
+            }
+            Refusal::Detect(e) => write!(f, "detection failed: {e}"),
+        }
+    }
+}
+
+/// Checks a cloud frame from another process before anything trusts it.
+fn validate_cloud(f: &PointCloudFrame) -> Result<&[[f32; 3]], Refusal> {
+    let n = f.count as usize;
+    if n > ipc::MAX_CLOUD_POINTS {
+        return Err(Refusal::CountOverCapacity {
+            seq: f.seq,
+            count: f.count,
+        });
+    }
+    let pts = &f.points[..n];
+    if let Some(index) = pts.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        return Err(Refusal::NonFinite { seq: f.seq, index });
+    }
+    Ok(pts)
+}
+
+/// Checks a depth frame's size and intrinsics (or uses the override).
+fn validate_depth(
+    f: &DepthFrame,
+    over: Option<Intrinsics>,
+) -> Result<(Intrinsics, usize, usize), Refusal> {
+    let (w, h) = (f.width as usize, f.height as usize);
+    if w == 0 || h == 0 || w > ipc::MAX_DEPTH_WIDTH || h > ipc::MAX_DEPTH_HEIGHT {
+        return Err(Refusal::DepthSize {
+            seq: f.seq,
+            width: f.width,
+            height: f.height,
+        });
+    }
+    if !(f.depth_scale.is_finite() && f.depth_scale > 0.0) {
+        return Err(Refusal::DepthScale {
+            seq: f.seq,
+            scale: f.depth_scale,
+        });
+    }
+    let intr = over.unwrap_or(Intrinsics {
+        fx: f.fx,
+        fy: f.fy,
+        cx: f.cx,
+        cy: f.cy,
+    });
+    let sane = |v: f32, lo: f32, hi: f32| v.is_finite() && v > lo && v < hi;
+    if !(sane(intr.fx, 0.0, 1e5)
+        && sane(intr.fy, 0.0, 1e5)
+        && sane(intr.cx, -(w as f32), 2.0 * w as f32)
+        && sane(intr.cy, -(h as f32), 2.0 * h as f32))
+    {
+        return Err(Refusal::Intrinsics { seq: f.seq, intr });
+    }
+    Ok((intr, w, h))
+}
+
+/// Publishes the grasps (or an empty refused frame) in place in shared memory.
+fn publish(
+    publisher: &iceoryx2::port::publisher::Publisher<
+        iceoryx2::service::ipc::Service,
+        GraspFrame,
+        (),
+    >,
+    notifier: &iceoryx2::port::notifier::Notifier<iceoryx2::service::ipc::Service>,
+    stats: &mut Stats,
+    source_seq: u64,
+    source_stamp_ns: u64,
+    t0: Instant,
+    verdict: Result<&[econgrasp_runtime::grasp::Grasp], Refusal>,
+) -> Result<bool> {
+    let (grasps, status) = match verdict {
+        Ok(g) => (g, ipc::STATUS_OK),
+        Err(msg) => {
+            stats.rejected += 1;
+            eprintln!("refused {msg} (refused so far: {})", stats.rejected);
+            (&[][..], ipc::STATUS_REFUSED)
+        }
+    };
+    let compute_ns = t0.elapsed().as_nanos() as u64;
+    let mut sample = publisher
+        .loan_uninit()
+        .map_err(|e| anyhow::anyhow!("loaning a grasp sample: {e:?}"))?;
+    let n = grasps.len().min(MAX_FRAME_GRASPS);
+    // SAFETY: every field (and every grasp row, zeros past `count`) is written before assume_init.
+    let sample = unsafe {
+        let p = sample.payload_mut().as_mut_ptr();
+        (*p).seq = stats.published;
+        (*p).source_seq = source_seq;
+        (*p).source_stamp_ns = source_stamp_ns;
+        (*p).compute_ns = compute_ns;
+        (*p).count = n as u32;
+        (*p).skipped = stats.skipped as u32;
+        (*p).rejected = stats.rejected as u32;
+        (*p).status = status;
+        for (i, row) in (*p).grasps.iter_mut().enumerate() {
+            *row = if i < n {
+                grasps[i].as_array()
+            } else {
+                [0.0; GRASP_LEN]
+            };
+        }
+        (*p).publish_stamp_ns = ipc::now_ns();
+        sample.assume_init()
+    };
+    sample
+        .send()
+        .map_err(|e| anyhow::anyhow!("sending grasps: {e:?}"))?;
+    notifier
+        .notify()
+        .map_err(|e| anyhow::anyhow!("notifying: {e:?}"))?;
+    stats.published += 1;
+    Ok(status == ipc::STATUS_OK)
 }
