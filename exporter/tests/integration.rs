@@ -888,4 +888,92 @@ mod evaluator {
             }
         }
     }
+
+    /// A single-view cloud of the fixture scene: mesh surface samples and table-top points that a
+    /// camera at the origin sees (ray cast against both meshes), about 2 mm apart.
+    pub(super) fn fixture_cloud(dir: &std::path::Path) -> Vec<[f32; 3]> {
+        use econgrasp_exporter::eval::{force_closure::first_crossing, protocol, Vec3};
+        let sc = load_fixture(dir).unwrap();
+        let poses = &sc.frames[0].poses;
+        let shapes: Vec<_> = sc.objects.iter().map(|o| o.mesh.to_trimesh().unwrap()).collect();
+        let visible = |p: Vec3| {
+            let dist = p.norm();
+            let dir = p / dist;
+            shapes.iter().zip(poses).all(|(sh, pose)| {
+                let inv = pose.inverse();
+                let o = inv.apply(&Vec3::zeros());
+                let d = inv.rotation * dir;
+                first_crossing(sh, &o, &d, dist - 1e-3).is_none()
+            })
+        };
+        let mut cloud = Vec::new();
+        for (o, pose) in sc.objects.iter().zip(poses) {
+            for q in protocol::sample_surface(&o.mesh, 2.5e5, 3) {
+                let p = pose.apply(&Vec3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+                if visible(p) {
+                    cloud.push([p.x as f32, p.y as f32, p.z as f32]);
+                }
+            }
+        }
+        let OwnedTable::CameraPoints(table) = &sc.frames[0].table else {
+            panic!()
+        };
+        // Top layer of the table grid (z fastest, last of 6 is the top face), densified 4×.
+        let top: Vec<&[f32; 3]> = table.iter().skip(5).step_by(6).collect();
+        let (ex, ey) = (
+            Vec3::from(top[1].map(|v| v as f64)) - Vec3::from(top[0].map(|v| v as f64)),
+            Vec3::from(top[125].map(|v| v as f64)) - Vec3::from(top[0].map(|v| v as f64)),
+        );
+        for t in &top {
+            let base = Vec3::from(t.map(|v| v as f64));
+            if base.norm() > 0.9 {
+                continue;
+            }
+            for i in 0..4 {
+                for j in 0..4 {
+                    let p = base + ex * (i as f64 / 4.0) + ey * (j as f64 / 4.0);
+                    if (p.x.abs() < 0.25 && p.y.abs() < 0.25) && visible(p) {
+                        cloud.push([p.x as f32, p.y as f32, p.z as f32]);
+                    }
+                }
+            }
+        }
+        cloud
+    }
+
+    /// The antipodal baseline on the fixture scene (a synthetic single-view cloud): prints its AP.
+    #[test]
+    fn antipodal_baseline_on_fixture_scene() {
+        use econgrasp_exporter::eval::baseline::{AntipodalBaseline, AntipodalParams};
+        let Some(dir) = shared() else { return };
+        let cloud = fixture_cloud(&dir);
+        let t0 = std::time::Instant::now();
+        let grasps = AntipodalBaseline::new(AntipodalParams::default()).detect(&cloud);
+        let detect = t0.elapsed();
+        let (ev, poses, table) = scene(&dir);
+        let out = ev
+            .evaluate(&FrameInput {
+                poses: &poses,
+                table: TableRef::CameraPoints(&table),
+                grasps: &grasps,
+            })
+            .unwrap();
+        let ok = out.ranked.iter().filter(|v| v.fc_score > 0.0).count();
+        let coll = out.ranked.iter().filter(|v| v.collision).count();
+        let empty = out.ranked.iter().filter(|v| v.empty).count();
+        println!(
+            "antipodal baseline: {} cloud points, {} grasps in {:.0} ms; evaluated {}, force \
+             closure {ok}, collided {coll}, empty {empty}; AP {:.2}, AP0.8 {:.2}, AP0.4 {:.2}",
+            cloud.len(),
+            grasps.len(),
+            detect.as_secs_f64() * 1e3,
+            out.ranked.len(),
+            out.ap * 100.0,
+            out.ap_at(0.8) * 100.0,
+            out.ap_at(0.4) * 100.0
+        );
+        assert!(!grasps.is_empty());
+        assert!(ok > 0, "no successful baseline grasp");
+    }
+
 }
