@@ -365,6 +365,29 @@ pub fn transform_points(points: &[[f32; 3]], pose: &[[f64; 4]; 4]) -> Vec<[f32; 
         .collect()
 }
 
+/// A frame's label points in the camera frame and their point graspness, over all objects of
+/// the scene: `objects[i]` with its scene collision and `poses[i]` (object → camera of the
+/// frame, e.g. [`crate::graspnet::ObjectPose::matrix`] of the annotation). Feed the result to
+/// [`point_graspness`].
+pub fn frame_label_points(
+    objects: &[(&DenseLabels, &SceneCollisionRef)],
+    poses: &[[[f64; 4]; 4]],
+) -> Result<(Vec<[f32; 3]>, Vec<f64>)> {
+    ensure!(
+        objects.len() == poses.len(),
+        "frame label points: {} objects but {} poses",
+        objects.len(),
+        poses.len()
+    );
+    let mut pts = Vec::new();
+    let mut g = Vec::new();
+    for ((labels, collision), pose) in objects.iter().zip(poses) {
+        g.extend(label_point_graspness(labels, collision)?);
+        pts.extend(transform_points(&labels.points, pose));
+    }
+    Ok((pts, g))
+}
+
 /// Point graspness of a frame's cloud (spec §5.1): every cloud point takes the graspness of its
 /// nearest label point (all objects' label points, camera frame, with their values from
 /// [`label_point_graspness`]), then min-max over the frame. A frame whose values are all equal
@@ -1205,6 +1228,9 @@ mod tests {
             [0.0, 0.0, 0.0, 1.0],
         ];
         let cam = transform_points(&l.points, &pose);
+        let (fp, fg) = frame_label_points(&[(&l, col.as_slice())], &[pose]).unwrap();
+        assert_eq!((&fp, &fg), (&cam, &g));
+        assert!(frame_label_points(&[(&l, col.as_slice())], &[]).is_err());
         let cloud = [
             [0.19, 0.0, 0.5],
             [0.01, 0.01, 0.5],

@@ -243,8 +243,8 @@ mod tests {
         let back = parse(&to_string(std::slice::from_ref(&o))).unwrap();
         assert_eq!(back, vec![o.clone()]);
         let q = ObjectPose::from_matrix(17, &o.matrix()).quat_wxyz;
-        for i in 0..4 {
-            assert!((q[i] - o.quat_wxyz[i]).abs() < 1e-12);
+        for (a, b) in q.iter().zip(&o.quat_wxyz) {
+            assert!((a - b).abs() < 1e-12);
         }
         assert!(parse("<scene><obj><obj_id>x</obj_id></obj></scene>").is_err());
     }
