@@ -56,19 +56,29 @@ pub enum CollisionError {
     Invalid(String),
 }
 
-/// The detector: owns the down-sampled cloud (sorted by x for range queries) and its scratch.
+/// The detector: owns the down-sampled cloud, sorted by a 2 cm grid cell in camera (x, y) so
+/// that a grasp only scans the cells its gripper box overlaps, and its scratch.
 #[derive(Debug, Clone)]
 pub struct CollisionDetector {
     params: CollisionParams,
     capacity: usize,
     /// (voxel key, point index) scratch for the down-sampling.
     keys: Vec<(u64, u32)>,
-    /// Voxel centroids, sorted by x.
+    /// Voxel centroids in voxel-key order (scratch).
+    centroids: Vec<[f32; 3]>,
+    /// Voxel centroids, sorted by grid cell.
     points: Vec<[f32; 3]>,
+    /// Grid cell key `iy << 32 | ix` of each point (sorted).
+    cells: Vec<u64>,
+    /// Grid origin (x, y) and number of cells along x and y.
+    grid_min: [f32; 2],
+    grid_n: [i64; 2],
 }
 
 const KEY_BITS: u32 = 21;
 const KEY_MAX: i64 = (1 << KEY_BITS) - 1;
+/// Edge of the (x, y) grid cells used to find the points near a grasp (m).
+const GRID_CELL: f32 = 0.02;
 
 impl CollisionDetector {
     /// Allocates for clouds of up to `max_points` points.
@@ -93,7 +103,11 @@ impl CollisionDetector {
             params,
             capacity: max_points,
             keys: Vec::with_capacity(max_points),
+            centroids: Vec::with_capacity(max_points),
             points: Vec::with_capacity(max_points),
+            cells: Vec::with_capacity(max_points),
+            grid_min: [0.0; 2],
+            grid_n: [0; 2],
         })
     }
 
@@ -101,7 +115,7 @@ impl CollisionDetector {
         &self.params
     }
 
-    /// The down-sampled scene, sorted by x.
+    /// The down-sampled scene (sorted by grid cell).
     pub fn points(&self) -> &[[f32; 3]] {
         &self.points
     }
@@ -112,6 +126,9 @@ impl CollisionDetector {
     pub fn set_cloud(&mut self, cloud: &[[f32; 3]]) -> Result<usize, CollisionError> {
         self.keys.clear();
         self.points.clear();
+        self.centroids.clear();
+        self.cells.clear();
+        self.grid_n = [0; 2];
         let stride = cloud.len().div_ceil(self.capacity).max(1);
         let finite = |p: &&[f32; 3]| p.iter().all(|v| v.is_finite());
         let mut min = [f32::INFINITY; 3];
@@ -159,11 +176,25 @@ impl CollisionDetector {
                 end += 1;
             }
             let n = (end - start) as f64;
-            self.points
+            self.centroids
                 .push([(s[0] / n) as f32, (s[1] / n) as f32, (s[2] / n) as f32]);
             start = end;
         }
-        self.points.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]));
+        // Sort the centroids by grid cell (ties in voxel-key order: deterministic).
+        self.grid_min = [min[0], min[1]];
+        self.keys.clear();
+        for (i, p) in self.centroids.iter().enumerate() {
+            let ix = ((p[0] - min[0]) / GRID_CELL).floor().max(0.0) as u64;
+            let iy = ((p[1] - min[1]) / GRID_CELL).floor().max(0.0) as u64;
+            self.grid_n[0] = self.grid_n[0].max(ix as i64 + 1);
+            self.grid_n[1] = self.grid_n[1].max(iy as i64 + 1);
+            self.keys.push(((iy << 32) | ix, i as u32));
+        }
+        self.keys.sort_unstable();
+        for &(cell, i) in &self.keys {
+            self.cells.push(cell);
+            self.points.push(self.centroids[i as usize]);
+        }
         Ok(self.points.len())
     }
 
@@ -173,41 +204,55 @@ impl CollisionDetector {
         let a = self.params.approach_dist.max(FINGER_WIDTH);
         let (l, f) = (FINGER_LENGTH, FINGER_WIDTH);
         let x_lo = d - l - BOTTOM_THICKNESS - a;
-        // Camera-frame x range of the gripper box (centre ± half extent along camera x).
-        let c = [(d + x_lo) * 0.5, 0.0, 0.0];
+        // Camera-frame (x, y) box of the gripper box (centre ± half extent along each axis).
+        let c = (d + x_lo) * 0.5;
         let e = [(d - x_lo) * 0.5, w * 0.5 + f, h * 0.5];
-        let cx = g.translation[0] + g.r(0, 0) * c[0];
-        let ex = g.r(0, 0).abs() * e[0] + g.r(0, 1).abs() * e[1] + g.r(0, 2).abs() * e[2];
-        let lo = self.points.partition_point(|p| p[0] <= cx - ex - 1e-6);
+        let mut range = [[0i64; 2]; 2];
+        for (axis, r) in range.iter_mut().enumerate() {
+            let centre = g.translation[axis] + g.r(axis, 0) * c;
+            let ext = (0..3).map(|j| g.r(axis, j).abs() * e[j]).sum::<f32>() + 1e-4;
+            let lo = ((centre - ext - self.grid_min[axis]) / GRID_CELL).floor();
+            let hi = ((centre + ext - self.grid_min[axis]) / GRID_CELL).floor();
+            if !(lo.is_finite() && hi.is_finite()) || hi < 0.0 || lo >= self.grid_n[axis] as f32 {
+                return (0, 0);
+            }
+            *r = [lo.max(0.0) as i64, (hi as i64).min(self.grid_n[axis] - 1)];
+        }
         let (mut hits, mut inner) = (0, 0);
-        for p in &self.points[lo..] {
-            if p[0] >= cx + ex + 1e-6 {
-                break;
-            }
-            let dp = [
-                p[0] - g.translation[0],
-                p[1] - g.translation[1],
-                p[2] - g.translation[2],
-            ];
-            // q = Rᵀ dp (the reference computes dp @ R).
-            let qz = dp[0] * g.r(0, 2) + dp[1] * g.r(1, 2) + dp[2] * g.r(2, 2);
-            if !(qz > -h * 0.5 && qz < h * 0.5) {
-                continue;
-            }
-            let qy = dp[0] * g.r(0, 1) + dp[1] * g.r(1, 1) + dp[2] * g.r(2, 1);
-            if !(qy > -(w * 0.5 + f) && qy < w * 0.5 + f) {
-                continue;
-            }
-            let qx = dp[0] * g.r(0, 0) + dp[1] * g.r(1, 0) + dp[2] * g.r(2, 0);
-            let finger_x = qx > d - l && qx < d;
-            let between = qy >= -w * 0.5 && qy <= w * 0.5;
-            let hit = (finger_x && !between)
-                || (qx <= d - l && qx > d - l - BOTTOM_THICKNESS)
-                || (qx <= d - l - BOTTOM_THICKNESS && qx > x_lo);
-            if hit {
-                hits += 1;
-            } else if finger_x && between {
-                inner += 1;
+        for iy in range[1][0]..=range[1][1] {
+            let row = (iy as u64) << 32;
+            let a = self
+                .cells
+                .partition_point(|&k| k < row | range[0][0] as u64);
+            let b = self
+                .cells
+                .partition_point(|&k| k <= row | range[0][1] as u64);
+            for p in &self.points[a..b] {
+                let dp = [
+                    p[0] - g.translation[0],
+                    p[1] - g.translation[1],
+                    p[2] - g.translation[2],
+                ];
+                // q = Rᵀ dp (the reference computes dp @ R).
+                let qz = dp[0] * g.r(0, 2) + dp[1] * g.r(1, 2) + dp[2] * g.r(2, 2);
+                if !(qz > -h * 0.5 && qz < h * 0.5) {
+                    continue;
+                }
+                let qy = dp[0] * g.r(0, 1) + dp[1] * g.r(1, 1) + dp[2] * g.r(2, 1);
+                if !(qy > -(w * 0.5 + f) && qy < w * 0.5 + f) {
+                    continue;
+                }
+                let qx = dp[0] * g.r(0, 0) + dp[1] * g.r(1, 0) + dp[2] * g.r(2, 0);
+                let finger_x = qx > d - l && qx < d;
+                let between = qy >= -w * 0.5 && qy <= w * 0.5;
+                let hit = (finger_x && !between)
+                    || (qx <= d - l && qx > d - l - BOTTOM_THICKNESS)
+                    || (qx <= d - l - BOTTOM_THICKNESS && qx > x_lo);
+                if hit {
+                    hits += 1;
+                } else if finger_x && between {
+                    inner += 1;
+                }
             }
         }
         (hits, inner)
@@ -355,6 +400,66 @@ mod tests {
         det.set_cloud(&[[0.0, 0.0, 0.0]]).unwrap();
         assert_eq!(det.count(&g), (0, 1));
         assert!(!det.collides(&g));
+    }
+
+    /// Straight transcription of `collision_detector.py`'s masks over every point.
+    fn reference_count(pts: &[[f32; 3]], g: &Grasp, approach: f32) -> usize {
+        let (d, w, h) = (g.depth, g.width, g.height);
+        let (l, f) = (FINGER_LENGTH, FINGER_WIDTH);
+        let a = approach.max(f);
+        pts.iter()
+            .filter(|p| {
+                let dp = [
+                    p[0] - g.translation[0],
+                    p[1] - g.translation[1],
+                    p[2] - g.translation[2],
+                ];
+                let q: [f32; 3] = std::array::from_fn(|j| (0..3).map(|i| dp[i] * g.r(i, j)).sum());
+                let m1 = q[2] > -h / 2.0 && q[2] < h / 2.0;
+                let m2 = q[0] > d - l && q[0] < d;
+                let m3 = q[1] > -(w / 2.0 + f);
+                let m4 = q[1] < -w / 2.0;
+                let m5 = q[1] < w / 2.0 + f;
+                let m6 = q[1] > w / 2.0;
+                let m7 = q[0] <= d - l && q[0] > d - l - f;
+                let m8 = q[0] <= d - l - f && q[0] > d - l - f - a;
+                (m1 && m2 && m3 && m4)
+                    || (m1 && m2 && m5 && m6)
+                    || (m1 && m3 && m5 && m7)
+                    || (m1 && m3 && m5 && m8)
+            })
+            .count()
+    }
+
+    #[test]
+    fn grid_search_matches_brute_force() {
+        // A random box of points and random grasps around it.
+        let mut s = 12345u64;
+        let mut r = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let cloud: Vec<[f32; 3]> = (0..20_000)
+            .map(|_| [r() * 0.3 - 0.15, r() * 0.3 - 0.15, 0.5 + r() * 0.1])
+            .collect();
+        let mut det = CollisionDetector::new(CollisionParams::default(), 20_000).unwrap();
+        det.set_cloud(&cloud).unwrap();
+        let mut total = 0;
+        for i in 0..300 {
+            let v = crate::views::view(i, 300);
+            let mut g = grasp(
+                [r() * 0.4 - 0.2, r() * 0.4 - 0.2, 0.45 + r() * 0.2],
+                [-v[0], -v[1], -v[2]],
+                0.01 * (1 + i % 4) as f32,
+            );
+            g.width = r() * 0.1;
+            let want = reference_count(det.points(), &g, APPROACH_DIST);
+            assert_eq!(det.count(&g).0, want, "grasp {i}");
+            total += want;
+        }
+        assert!(total > 1000, "{total}");
     }
 
     #[test]
