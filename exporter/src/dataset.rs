@@ -24,12 +24,21 @@
 //! per object of the scene (scene order), true = collides with another object or the table
 //! (grasps with μ = −1 are not tested and read false).
 //!
-//! `economic.safetensors` (`format = econgrasp-economic-v1`): exactly the arrays of the paper's
-//! `generate_economic.py` ([`EconomicLabels`]): `points` F32 [Np,3], `rotations`, `depth`,
-//! `scores`, `widths` U8 [Np,300] (slot order), `pointid` U8 [Np], `vgraspness` F32 [Np,300]
-//! (object-view order), `topview` U16 [Np,300].
+//! `economic.safetensors`: E1's format (`economic::write_safetensors`): the arrays of the paper's
+//! `generate_economic.py` with the same names, dtypes and shapes, plus metadata `object_ids`.
+//!
+//! `scene.safetensors` (`format = econgrasp-scene-v1`, metadata `seed`, `object_names` JSON):
+//! `object_poses` F32 [n,4,4] object → table, `camera_poses` F32 [V,4,4] camera → table,
+//! `object_ids` U32 [n] (index into `dataset.json`'s object list).
+//!
+//! `frames/%04d.safetensors` (`format = econgrasp-frame-v1`): `depth` U16 [H,W] millimetres
+//! (0 = no return), `seg` U8 [H,W] (0 = background, i + 1 = scene object i), `workspace` BOOL
+//! [H,W] (GraspNet's crop), `camera_pose` F32 [4,4] camera → table, `object_poses` F32 [n,4,4]
+//! object → camera, `intrinsics` F32 [3,3], `graspness` F32 [M] point graspness of the cropped
+//! cloud (valid pixels inside the workspace, row-major pixel order), `cloud_index` U32 [M] the
+//! pixel index of each of those points.
 
-use crate::labels::{DenseLabels, EconomicLabels, GRASPS_PER_POINT, NUM_ANGLES, NUM_DEPTHS};
+use crate::labels::{DenseLabels, GRASPS_PER_POINT, NUM_ANGLES, NUM_DEPTHS};
 use crate::labels::{SceneCollision, NUM_VIEWS};
 use anyhow::{bail, Context, Result};
 use safetensors::{Dtype, SafeTensors};
@@ -279,67 +288,146 @@ pub fn write_collision(path: &Path, per_object: &[SceneCollision]) -> Result<()>
     write_tensors(path, &t, meta("econgrasp-collision-v1"))
 }
 
-/// Writes a scene's economic labels (`econgrasp-economic-v1`).
-pub fn write_economic(path: &Path, e: &EconomicLabels) -> Result<()> {
-    let np = e.num_points();
-    let pts: Vec<f32> = e.points.iter().flatten().copied().collect();
-    let sv = vec![np, NUM_VIEWS];
-    write_tensors(
-        path,
-        &[
-            OwnedTensor::f32("points", vec![np, 3], &pts),
-            OwnedTensor::u8("rotations", sv.clone(), e.rotations.clone()),
-            OwnedTensor::u8("depth", sv.clone(), e.depth.clone()),
-            OwnedTensor::u8("scores", sv.clone(), e.scores.clone()),
-            OwnedTensor::u8("widths", sv.clone(), e.widths.clone()),
-            OwnedTensor::u8("pointid", vec![np], e.pointid.clone()),
-            OwnedTensor::f32("vgraspness", sv.clone(), &e.vgraspness),
-            OwnedTensor::u16("topview", sv, &e.topview),
-        ],
-        meta("econgrasp-economic-v1"),
-    )
+#[derive(clap::Args, Debug)]
+pub struct LabelsArgs {
+    /// Dataset folder written by `exporter synth`.
+    #[arg(long)]
+    pub data: std::path::PathBuf,
+    /// Require and measure the dense label files (written by `synth --dense`); without it the
+    /// dense size is only the GraspNet-layout estimate from the label point counts.
+    #[arg(long)]
+    pub dense: bool,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
-/// Reads a scene's economic labels.
-pub fn read_economic(path: &Path) -> Result<EconomicLabels> {
-    let f = TensorFile::open(path)?;
-    (|| {
-        let (ps, pts) = f.f32("points")?;
-        if ps.len() != 2 || ps[1] != 3 {
-            bail!("tensor `points` has shape {ps:?}, expected [Np, 3]");
+/// Label storage of a dataset (`exporter labels`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct LabelBytes {
+    pub scenes: usize,
+    pub objects: usize,
+    /// Economic label files (one per scene), bytes on disk.
+    pub economic_bytes: u64,
+    /// Dense files on disk: per-object labels plus per-scene collision (None when absent).
+    pub dense_bytes: Option<u64>,
+    pub dense_object_bytes: u64,
+    pub dense_collision_bytes: u64,
+    /// The same dense labels in GraspNet-1Billion's layout (`grasp_label` npz: points f32,
+    /// offsets 3×f32, scores f32, collision bool per grasp; `collision_label`: bool per grasp
+    /// per scene object), from the point counts.
+    pub graspnet_dense_bytes: u64,
+    /// `graspnet_dense_bytes / economic_bytes` (the paper: 55 GB / 1.6 GB ≈ 34).
+    pub ratio_graspnet: f64,
+    /// `dense_bytes / economic_bytes` when the dense files are present.
+    pub ratio_dense: Option<f64>,
+}
+
+fn file_len(p: &Path) -> u64 {
+    std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)
+}
+
+/// Measures the label storage of a dataset folder.
+pub fn label_bytes(dir: &Path, require_dense: bool) -> Result<LabelBytes> {
+    let info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("dataset.json"))
+            .with_context(|| format!("{}: not a dataset (no dataset.json)", dir.display()))?,
+    )?;
+    let mut points: HashMap<u64, u64> = HashMap::new();
+    for o in info["objects"].as_array().into_iter().flatten() {
+        if let (Some(id), Some(n)) = (o["id"].as_u64(), o["label_points"].as_u64()) {
+            points.insert(id, n);
         }
-        let np = ps[0];
-        let sv = [np, NUM_VIEWS];
-        let u8t = |n: &str| -> Result<Vec<u8>> {
-            let (s, v) = f.u8(n)?;
-            expect_shape(n, &s, &sv)?;
-            Ok(v)
-        };
-        let (s, pointid) = f.u8("pointid")?;
-        expect_shape("pointid", &s, &[np])?;
-        let (s, vgraspness) = f.f32("vgraspness")?;
-        expect_shape("vgraspness", &s, &sv)?;
-        let (s, topview) = f.u16("topview")?;
-        expect_shape("topview", &s, &sv)?;
-        Ok(EconomicLabels {
-            points: pts.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            rotations: u8t("rotations")?,
-            depth: u8t("depth")?,
-            scores: u8t("scores")?,
-            widths: u8t("widths")?,
-            pointid,
-            vgraspness,
-            topview,
-        })
-    })()
-    .with_context(|| format!("reading economic labels {}", path.display()))
+    }
+    let per_grasp_object = (3 * 4 + 4 + 1) as u64;
+    let g = GRASPS_PER_POINT as u64;
+    let mut r = LabelBytes {
+        objects: points.len(),
+        ..Default::default()
+    };
+    r.graspnet_dense_bytes = points
+        .values()
+        .map(|&n| n * 12 + n * g * per_grasp_object)
+        .sum();
+    let scenes = dir.join("scenes");
+    let mut names: Vec<_> = std::fs::read_dir(&scenes)
+        .with_context(|| format!("listing {}", scenes.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    names.sort();
+    for sd in names {
+        let econ = sd.join("economic.safetensors");
+        if !econ.exists() {
+            continue;
+        }
+        r.scenes += 1;
+        r.economic_bytes += file_len(&econ);
+        let (_, ids) = crate::economic::read_safetensors(&econ)?;
+        for id in ids {
+            r.graspnet_dense_bytes += points.get(&(id as u64)).copied().unwrap_or(0) * g;
+        }
+        let coll = sd.join("collision.safetensors");
+        if coll.exists() {
+            r.dense_collision_bytes += file_len(&coll);
+        } else if require_dense {
+            bail!(
+                "{}: no dense collision (build with `synth --dense`)",
+                coll.display()
+            );
+        }
+    }
+    let od = dir.join("objects");
+    if od.exists() {
+        for e in std::fs::read_dir(&od)?.flatten() {
+            if e.path().to_string_lossy().ends_with(".dense.safetensors") {
+                r.dense_object_bytes += file_len(&e.path());
+            }
+        }
+    }
+    if require_dense && r.dense_object_bytes == 0 {
+        bail!(
+            "{}: no dense object labels (build with `synth --dense`)",
+            od.display()
+        );
+    }
+    let e = r.economic_bytes.max(1) as f64;
+    r.ratio_graspnet = r.graspnet_dense_bytes as f64 / e;
+    if r.dense_object_bytes > 0 {
+        let d = r.dense_object_bytes + r.dense_collision_bytes;
+        r.dense_bytes = Some(d);
+        r.ratio_dense = Some(d as f64 / e);
+    }
+    Ok(r)
 }
 
-#[derive(clap::Args)]
-pub struct LabelsArgs {}
-
-pub fn run_labels(_a: LabelsArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`exporter labels` is not implemented yet")
+pub fn run_labels(a: LabelsArgs) -> Result<()> {
+    let r = label_bytes(&a.data, a.dense)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    let mb = |b: u64| b as f64 / 1e6;
+    println!("{} scenes, {} objects", r.scenes, r.objects);
+    println!(
+        "economic labels           {:>12.2} MB",
+        mb(r.economic_bytes)
+    );
+    if let Some(d) = r.dense_bytes {
+        println!(
+            "dense labels (ours)       {:>12.2} MB  (objects {:.2}, scene collision {:.2}); ratio {:.1}",
+            mb(d),
+            mb(r.dense_object_bytes),
+            mb(r.dense_collision_bytes),
+            r.ratio_dense.unwrap_or(0.0)
+        );
+    }
+    println!(
+        "dense, GraspNet layout    {:>12.2} MB  ratio {:.1} (paper: 55 GB / 1.6 GB ≈ 34)",
+        mb(r.graspnet_dense_bytes),
+        r.ratio_graspnet
+    );
+    Ok(())
 }
 
 #[cfg(test)]
