@@ -977,3 +977,142 @@ mod evaluator {
     }
 
 }
+
+mod dense_labels {
+    //! Dense labels, scene collision and the lazy economic path (dense.rs) against the
+    //! brute-force reference (full scene-collision table, then E1's economic functions).
+    use econgrasp_exporter::dense::{self, DenseParams, LabelObject, Placed, SceneCollider};
+    use econgrasp_exporter::economic;
+    use econgrasp_exporter::labels::{DenseLabels, EconomicLabels};
+    use econgrasp_exporter::mesh::{Object, ObjectSet};
+    use econgrasp_exporter::scene::{Scene, SceneConfig};
+    use parry3d::math::{Pose, Vector};
+
+    fn small_set() -> ObjectSet {
+        let mut set = ObjectSet::default();
+        set.push(Object::new("box", econgrasp_exporter::mesh::procedural::cuboid(0.05, 0.04, 0.06)).unwrap());
+        set.push(Object::new("cyl", econgrasp_exporter::mesh::procedural::cylinder(0.025, 0.08, 24)).unwrap());
+        set.push(Object::new("box2", econgrasp_exporter::mesh::procedural::cuboid(0.03, 0.06, 0.04)).unwrap());
+        set
+    }
+
+    fn label(o: &Object) -> DenseLabels {
+        let obj = LabelObject::new(&o.mesh).unwrap();
+        let pts = dense::sample_points(&o.mesh, 0.02, 1);
+        dense::dense_labels_at(&obj, pts, &indicatif::ProgressBar::hidden())
+    }
+
+    /// Objects pushed close together so that many label grasps collide with neighbours.
+    fn crowded(set: &ObjectSet) -> Vec<Pose> {
+        let z = |i: usize| {
+            let (lo, _) = set[i].mesh.aabb();
+            -lo[2]
+        };
+        vec![
+            Pose::from_translation(Vector::new(0.0, 0.0, z(0))),
+            Pose::from_translation(Vector::new(0.052, 0.0, z(1))),
+            Pose::from_translation(Vector::new(-0.045, 0.01, z(2))),
+        ]
+    }
+
+    #[test]
+    fn lazy_economic_labels_equal_brute_force() {
+        let set = small_set();
+        let labels: Vec<DenseLabels> = set.objects.iter().map(label).collect();
+        let geo: Vec<LabelObject> = set.objects.iter().map(|o| LabelObject::new(&o.mesh).unwrap()).collect();
+        let poses = crowded(&set);
+        let placed: Vec<Placed> = geo.iter().zip(&poses).map(|(g, p)| Placed { object: g, pose: *p }).collect();
+        let sc = SceneCollider::new(&placed);
+        // Brute force.
+        let full: Vec<Vec<bool>> = (0..3).map(|i| sc.dense_collision(i, &labels[i])).collect();
+        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> =
+            labels.iter().zip(&full).map(|(l, c)| (l, c.as_slice())).collect();
+        let want = economic::economic_labels(&pairs).unwrap();
+        // Lazy.
+        let mut got = EconomicLabels::default();
+        let mut tested = 0;
+        let mut positive = 0;
+        let mut colliding = 0;
+        for i in 0..3 {
+            let lazy = sc.lazy_object(i, &labels[i]);
+            economic::push_object(&mut got, &labels[i].points, i as u8, &lazy.per_point);
+            assert_eq!(lazy.graspness, economic::label_point_graspness(&labels[i], &full[i]).unwrap());
+            tested += lazy.tested;
+            positive += labels[i].scores.iter().filter(|&&m| m > 0.0).count() as u64;
+            colliding += full[i].iter().filter(|&&c| c).count() as u64;
+        }
+        eprintln!(
+            "economic points {} of {}; collision tests lazy {tested} vs dense {positive}; colliding {colliding}",
+            got.num_points(),
+            labels.iter().map(|l| l.num_points()).sum::<usize>()
+        );
+        assert!(colliding > 100, "the scene should be crowded");
+        assert!(want.num_points() > 0);
+        assert!(tested < positive);
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn generated_scene_lazy_equals_brute_force() {
+        let set = small_set();
+        let cfg = SceneConfig { num_objects: (3, 3), ..Default::default() };
+        let scene = Scene::generate(&set, &[0, 1, 2], &cfg, 5).unwrap();
+        let labels: Vec<DenseLabels> = scene.objects.iter().map(|o| label(&set[o.object])).collect();
+        let geo: Vec<LabelObject> =
+            scene.objects.iter().map(|o| LabelObject::new(&set[o.object].mesh).unwrap()).collect();
+        let placed: Vec<Placed> =
+            geo.iter().zip(&scene.objects).map(|(g, o)| Placed { object: g, pose: o.pose }).collect();
+        let sc = SceneCollider::new(&placed);
+        let full: Vec<Vec<bool>> = (0..labels.len()).map(|i| sc.dense_collision(i, &labels[i])).collect();
+        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> =
+            labels.iter().zip(&full).map(|(l, c)| (l, c.as_slice())).collect();
+        let want = economic::economic_labels(&pairs).unwrap();
+        let mut got = EconomicLabels::default();
+        for (i, l) in labels.iter().enumerate() {
+            let lazy = sc.lazy_object(i, l);
+            economic::push_object(&mut got, &l.points, i as u8, &lazy.per_point);
+        }
+        // Resting on the table: grasps from below collide.
+        assert!(full.iter().flatten().any(|&c| c));
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn dense_labels_cache_round_trip() {
+        let set = small_set();
+        let dir = std::env::temp_dir().join(format!("econgrasp-dense-cache-{}", std::process::id()));
+        let p = DenseParams { spacing: 0.03, seed: 2 };
+        let a = dense::dense_labels(&set[0].mesh, &p, Some(&dir), false, "box").unwrap();
+        let files: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert_eq!(files.len(), 1);
+        let b = dense::dense_labels(&set[0].mesh, &p, Some(&dir), false, "box").unwrap();
+        assert_eq!(a, b);
+        assert!(a.scores.iter().any(|&m| m == 0.1), "a box has grasps at the lowest μ class");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn synth_and_labels_commands() {
+        let out = std::env::temp_dir().join(format!("econgrasp-synth-{}", std::process::id()));
+        let exe = env!("CARGO_BIN_EXE_exporter");
+        let st = std::process::Command::new(exe)
+            .args(["synth", "--procedural", "3", "--scenes", "1", "--views", "2", "--spacing", "0.03"])
+            .args(["--downscale", "8", "--dense", "--quiet", "--json", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+        let s: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+        assert_eq!(s["frames"], 2);
+        let st = std::process::Command::new(exe)
+            .args(["labels", "--json", "--dense", "--data"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+        assert!(r["economic_bytes"].as_u64().unwrap() > 0);
+        assert!(r["dense_bytes"].as_u64().unwrap() > r["economic_bytes"].as_u64().unwrap());
+        std::fs::remove_dir_all(&out).ok();
+    }
+}
