@@ -390,6 +390,9 @@ pub fn build(
         let o = &set[i];
         let t = Instant::now();
         let l = dense_labels_of(o, &plan.params, opt.cache.as_deref(), &mp, opt.progress)?;
+        if opt.graspnet {
+            crate::graspnet::write_object_labels(&out.join("graspnet"), i as u32, &l)?;
+        }
         if opt.dense {
             let d = out.join("objects");
             std::fs::create_dir_all(&d)?;
@@ -620,9 +623,124 @@ fn build_scene(
                 HashMap::from([("format".to_string(), "econgrasp-frame-v1".to_string())]),
             )
         })?;
+    if opt.graspnet {
+        write_graspnet_scene(
+            set,
+            scene,
+            id,
+            &out.join("graspnet"),
+            noise,
+            &econ,
+            &dense_coll,
+        )?;
+    }
     Ok(SceneResult {
         economic_points: econ.num_points(),
         collision_tests: tests,
         positive,
     })
+}
+
+/// Writes one scene in the GraspNet-1Billion layout under `root` (Kinect camera): frames
+/// (depth, label = object id + 1, meta, annotations), camK, camera poses, the economic labels
+/// (`economic_grasp_label_300views/scene_%04d_labels.npz`) and, with dense collision, the
+/// collision labels. Object ids are indices into the run's object list.
+fn write_graspnet_scene(
+    set: &ObjectSet,
+    scene: &Scene,
+    id: u32,
+    root: &Path,
+    noise: &NoiseModel,
+    econ: &EconomicLabels,
+    dense_coll: &[Vec<bool>],
+) -> Result<()> {
+    use crate::graspnet::{self, Camera, GraspNetScene, Meta, ObjectPose};
+    let f64rows = |p: &parry3d::math::Pose| -> [[f64; 4]; 4] {
+        let r = pose_to_rows(p);
+        std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] as f64))
+    };
+    let ids: Vec<u32> = scene.objects.iter().map(|o| o.object as u32).collect();
+    let k = scene.intrinsics;
+    let km = k.matrix();
+    let cam_k: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| km[i][j] as f64));
+    let frames = (0..scene.num_views())
+        .into_par_iter()
+        .map(|v| {
+            let f = scene.frame(set, v, noise);
+            let poses = scene.object_poses_in_camera(v);
+            let label = f
+                .seg
+                .iter()
+                .map(|&s| {
+                    if s == 0 {
+                        0
+                    } else {
+                        (ids[s as usize - 1] + 1) as u8
+                    }
+                })
+                .collect();
+            let annotation = poses
+                .iter()
+                .zip(&ids)
+                .map(|(p, &oid)| {
+                    let q = p.rotation;
+                    ObjectPose {
+                        obj_id: oid,
+                        obj_name: set[oid as usize].name.clone(),
+                        obj_path: set[oid as usize]
+                            .path
+                            .as_ref()
+                            .map(|p| p.display().to_string())
+                            .unwrap_or_default(),
+                        pos: [
+                            p.translation.x as f64,
+                            p.translation.y as f64,
+                            p.translation.z as f64,
+                        ],
+                        quat_wxyz: [q.w as f64, q.x as f64, q.y as f64, q.z as f64],
+                    }
+                })
+                .collect();
+            graspnet::Frame {
+                width: k.width,
+                height: k.height,
+                depth: f.depth_mm,
+                label,
+                meta: Meta {
+                    cls_indexes: ids.iter().map(|i| i + 1).collect(),
+                    poses: poses
+                        .iter()
+                        .map(|p| {
+                            let r = pose_to_rows(p);
+                            [r[0], r[1], r[2]]
+                        })
+                        .collect(),
+                    intrinsic: cam_k,
+                    factor_depth: 1000.0,
+                },
+                annotation,
+            }
+        })
+        .collect();
+    let gs = GraspNetScene {
+        scene_id: id,
+        camera: Camera::Kinect,
+        object_ids: ids.clone(),
+        cam_k,
+        camera_poses: scene.camera_poses_wrt_cam0().iter().map(f64rows).collect(),
+        cam0_wrt_table: f64rows(&scene.cam0_wrt_table()),
+        frames,
+    };
+    graspnet::write_scene(root, &gs)?;
+    let ed = root.join("economic_grasp_label_300views");
+    std::fs::create_dir_all(&ed)?;
+    economic::write_npz(&ed.join(format!("scene_{id:04}_labels.npz")), econ)?;
+    if !dense_coll.is_empty() {
+        let c: Vec<(usize, &[bool])> = dense_coll
+            .iter()
+            .map(|c| (c.len() / crate::labels::GRASPS_PER_POINT, c.as_slice()))
+            .collect();
+        graspnet::write_scene_collision(root, id, &c)?;
+    }
+    Ok(())
 }
