@@ -1097,13 +1097,21 @@ mod dense_labels {
         let exe = env!("CARGO_BIN_EXE_exporter");
         let st = std::process::Command::new(exe)
             .args(["synth", "--procedural", "3", "--scenes", "1", "--views", "2", "--spacing", "0.03"])
-            .args(["--downscale", "8", "--dense", "--quiet", "--json", "--out"])
+            .args(["--downscale", "8", "--dense", "--graspnet", "--quiet", "--json", "--out"])
             .arg(&out)
             .output()
             .unwrap();
         assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
         let s: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
         assert_eq!(s["frames"], 2);
+        // The GraspNet layout reads back to the same frames and economic labels.
+        let gn = out.join("graspnet");
+        let scene = econgrasp_exporter::graspnet::read_scene(&gn, 0, econgrasp_exporter::graspnet::Camera::Kinect).unwrap();
+        let f0 = econgrasp_exporter::dataset::TensorFile::open(&out.join("scenes/scene_0000/frames/0000.safetensors")).unwrap();
+        assert_eq!(scene.frames[0].depth, f0.u16("depth").unwrap().1);
+        let (ours, _) = economic::read_safetensors(&out.join("scenes/scene_0000/economic.safetensors")).unwrap();
+        let theirs = economic::read_npz(&gn.join("economic_grasp_label_300views/scene_0000_labels.npz")).unwrap();
+        assert_eq!(ours, theirs);
         let st = std::process::Command::new(exe)
             .args(["labels", "--json", "--dense", "--data"])
             .arg(&out)
