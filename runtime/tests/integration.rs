@@ -651,3 +651,324 @@ mod heads_golden {
         }
     }
 }
+
+/// `runtime serve`, `runtime publish` and `controller` as separate processes over iceoryx2
+/// (issue 5). Each test has its own IPC prefix and service name, kills its children and removes
+/// its shared-memory files when it ends, and bounds every wait.
+mod ipc {
+    use econgrasp_runtime::ipc::{self as eipc, GraspFrame, PointCloudFrame};
+    use econgrasp_runtime::model_format::{self, ArchConfig, Quantization};
+    use iceoryx2::service::port_factory::PortFactory as _;
+    use std::io::{BufRead, BufReader};
+    use std::path::PathBuf;
+    use std::process::{Child, Command, Stdio};
+    use std::sync::mpsc;
+    use std::time::{Duration, Instant};
+
+    /// Per-test prefix, service, temp dir (model, cloud, logs) and children; cleans up on drop.
+    struct Setup {
+        prefix: String,
+        service: String,
+        dir: PathBuf,
+        children: Vec<Child>,
+    }
+
+    impl Setup {
+        fn new(tag: &str) -> Setup {
+            Setup::sized(tag, 3000, 128, 4000)
+        }
+
+        /// A setup whose model samples `points` points and `seeds` seeds, and a cloud of `n`.
+        fn sized(tag: &str, points: usize, seeds: usize, n: usize) -> Setup {
+            let prefix = format!("egt{}{tag}_", std::process::id());
+            let dir = std::env::temp_dir().join(&prefix);
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            // A small edge model (fewer points and seeds than the preset: fast in tests).
+            let arch = ArchConfig { num_points: points, num_seeds: seeds, ..ArchConfig::edge() };
+            let header = model_format::new_header("edge", &arch, Quantization::F32);
+            let (bytes, _) = model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
+            std::fs::write(dir.join("m.safetensors"), bytes).unwrap();
+            let flat: Vec<f32> = cloud(n, 7).into_iter().flatten().collect();
+            std::fs::write(dir.join("cloud.npy"), econgrasp_runtime::output::npy_f32_bytes(&[flat.len() / 3, 3], &flat)).unwrap();
+            Setup { service: format!("econgrasp_test/{prefix}"), prefix, dir, children: Vec::new() }
+        }
+
+        fn path(&self, name: &str) -> String {
+            self.dir.join(name).to_string_lossy().into_owned()
+        }
+
+        fn cmd(&self, bin: &str, args: &[&str]) -> Command {
+            let mut c = Command::new(bin);
+            c.args(args).env("ECONGRASP_IPC_PREFIX", &self.prefix).stdin(Stdio::null());
+            c
+        }
+
+        /// Starts a child whose stderr goes to `<dir>/<log>`; returns its index.
+        fn spawn(&mut self, mut c: Command, log: &str, stdout: Stdio) -> usize {
+            let err = std::fs::File::create(self.dir.join(log)).unwrap();
+            self.children.push(c.stdout(stdout).stderr(err).spawn().unwrap());
+            self.children.len() - 1
+        }
+
+        fn log(&self, name: &str) -> String {
+            std::fs::read_to_string(self.dir.join(name)).unwrap_or_default()
+        }
+
+        /// Starts `runtime serve` and waits until its ports exist.
+        fn serve(&mut self) -> usize {
+            let c = self.cmd(env!("CARGO_BIN_EXE_runtime"), &["serve", "--model", &self.path("m.safetensors"), "--service", &self.service]);
+            let i = self.spawn(c, "serve.log", Stdio::null());
+            let deadline = Instant::now() + Duration::from_secs(15);
+            while !self.log("serve.log").contains("serving") {
+                assert!(self.children[i].try_wait().unwrap().is_none(), "serve exited: {}", self.log("serve.log"));
+                assert!(Instant::now() < deadline, "serve did not start: {}", self.log("serve.log"));
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            i
+        }
+
+        /// Replays the test cloud as camera frames.
+        fn publish(&mut self, rate: &str, count: &str) -> usize {
+            let c = self.cmd(
+                env!("CARGO_BIN_EXE_runtime"),
+                &["publish", "--input", &self.path("cloud.npy"), "--service", &self.service, "--rate", rate, "--count", count, "--wait-subscriber", "10"],
+            );
+            self.spawn(c, "publish.log", Stdio::null())
+        }
+
+        fn controller(&mut self, args: &[&str], log: &str) -> usize {
+            let mut all = vec!["--service", self.service.as_str()];
+            all.extend_from_slice(args);
+            let c = self.cmd(env!("CARGO_BIN_EXE_controller"), &all);
+            self.spawn(c, log, Stdio::piped())
+        }
+
+        /// Waits (bounded) for child `i` to exit; returns its exit code and stdout.
+        fn finish(&mut self, i: usize, within: Duration) -> (Option<i32>, String) {
+            let deadline = Instant::now() + within;
+            let status = loop {
+                if let Some(s) = self.children[i].try_wait().unwrap() {
+                    break s;
+                }
+                if Instant::now() > deadline {
+                    let _ = self.children[i].kill();
+                    break self.children[i].wait().unwrap();
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            };
+            let mut out = String::new();
+            if let Some(mut o) = self.children[i].stdout.take() {
+                let _ = std::io::Read::read_to_string(&mut o, &mut out);
+            }
+            (status.code(), out)
+        }
+
+        fn alive(&mut self, i: usize) -> bool {
+            self.children[i].try_wait().unwrap().is_none()
+        }
+
+        fn terminate(&self, i: usize) {
+            let pid = self.children[i].id().to_string();
+            assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+        }
+    }
+
+    impl Drop for Setup {
+        fn drop(&mut self) {
+            for c in &mut self.children {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+            let _ = std::fs::remove_dir_all(&self.dir);
+            // iceoryx2's files: shared memory, and node/service records under /tmp/iceoryx2
+            // (a node's folder there holds only its own files: removed when left empty).
+            fn sweep(dir: &std::path::Path, prefix: &str, depth: usize) {
+                for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+                    let p = e.path();
+                    if e.file_name().to_string_lossy().starts_with(prefix) {
+                        let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                    } else if p.is_dir() && depth > 0 {
+                        let before = std::fs::read_dir(&p).map(|r| r.count()).unwrap_or(0);
+                        sweep(&p, prefix, depth - 1);
+                        if before > 0 && depth == 1 {
+                            let _ = std::fs::remove_dir(&p); // fails unless now empty
+                        }
+                    }
+                }
+            }
+            sweep(std::path::Path::new("/dev/shm"), &self.prefix, 0);
+            sweep(std::path::Path::new("/tmp/iceoryx2"), &self.prefix, 2);
+        }
+    }
+
+    /// A tabletop-like cloud: a plane and a small box on it, jittered by `seed`.
+    fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
+        let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32
+        };
+        (0..n)
+            .map(|i| {
+                let (u, v) = (rnd() - 0.5, rnd() - 0.5);
+                if i % 3 == 0 {
+                    [0.04 * u, 0.04 * v, 0.55 + 0.01 * rnd()]
+                } else {
+                    [0.3 * u, 0.3 * v, 0.6 + 0.002 * rnd()]
+                }
+            })
+            .collect()
+    }
+
+    fn json(s: &str) -> serde_json::Value {
+        serde_json::from_str(s.trim()).unwrap_or_else(|e| panic!("not JSON ({e}): {s}"))
+    }
+
+    #[test]
+    fn published_frame_yields_the_grasps_of_runtime_detect() {
+        let mut t = Setup::new("a");
+        let o = Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .args(["detect", "--model", &t.path("m.safetensors"), "--input", &t.path("cloud.npy"), "--json"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let detected = json(&String::from_utf8_lossy(&o.stdout))["grasps"].clone();
+        assert!(!detected.as_array().unwrap().is_empty());
+
+        t.serve();
+        let c = t.controller(&["--once", "--json", "--give-up", "15"], "controller.log");
+        t.publish("20", "300");
+        let (code, out) = t.finish(c, Duration::from_secs(18));
+        assert_eq!(code, Some(0), "controller: {}\nserve: {}\npublish: {}", t.log("controller.log"), t.log("serve.log"), t.log("publish.log"));
+        let frame = json(&out);
+        assert_eq!(frame["status"], 0);
+        assert_eq!(frame["rejected"], 0);
+        assert_eq!(frame["grasps"], detected, "grasps over IPC differ from runtime detect");
+        assert!(frame["command"]["position"].is_array());
+    }
+
+    #[test]
+    fn serve_survives_a_killed_controller() {
+        let mut t = Setup::new("b");
+        let serve = t.serve();
+        let first = t.controller(&[], "controller1.log");
+        let publisher = t.publish("30", "450");
+        // Read the first controller's lines in a thread so that waiting for one is bounded.
+        let out = t.children[first].stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let line = rx.recv_timeout(Duration::from_secs(15)).unwrap_or_else(|_| panic!("no frame at the first controller: {}", t.log("serve.log")));
+        assert!(line.starts_with("frame "), "{line}");
+        t.children[first].kill().unwrap(); // SIGKILL mid-stream: no cleanup in that process
+        t.children[first].wait().unwrap();
+
+        std::thread::sleep(Duration::from_millis(300));
+        assert!(t.alive(serve), "serve died with the controller: {}", t.log("serve.log"));
+        let second = t.controller(&["--once", "--json", "--give-up", "10"], "controller2.log");
+        let (code, out) = t.finish(second, Duration::from_secs(12));
+        assert_eq!(code, Some(0), "second controller: {}\nserve: {}", t.log("controller2.log"), t.log("serve.log"));
+        assert_eq!(json(&out)["status"], 0);
+        assert!(t.alive(serve), "{}", t.log("serve.log"));
+
+        // SIGTERM: a clean shutdown with a summary and exit code 0.
+        t.terminate(serve);
+        let (code, _) = t.finish(serve, Duration::from_secs(5));
+        assert_eq!(code, Some(0), "{}", t.log("serve.log"));
+        assert!(t.log("serve.log").contains("served "), "{}", t.log("serve.log"));
+        t.children[publisher].kill().unwrap();
+    }
+
+    #[test]
+    fn malformed_frames_are_refused_and_counted() {
+        let mut t = Setup::new("c");
+        let serve = t.serve();
+        // A test-only camera and controller in this process, through the ipc module.
+        let node = eipc::node_with_prefix(&t.prefix).unwrap();
+        let cloud_name = eipc::cloud_service(&t.service);
+        let grasp_name = eipc::grasp_service(&t.service);
+        let cloud_svc = eipc::open_pubsub::<PointCloudFrame>(&node, &cloud_name).unwrap();
+        let publisher = cloud_svc.publisher_builder().create().unwrap();
+        let notifier = eipc::open_event(&node, &cloud_name).unwrap().notifier_builder().create().unwrap();
+        let subscriber = eipc::open_pubsub::<GraspFrame>(&node, &grasp_name).unwrap().subscriber_builder().create().unwrap();
+        let listener = eipc::open_event(&node, &grasp_name).unwrap().listener_builder().create().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while cloud_svc.dynamic_config().number_of_subscribers() == 0 {
+            assert!(Instant::now() < deadline, "serve never subscribed");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+
+        let good = cloud(4000, 7); // the cloud of the other tests: it has grasps
+        // Sends a frame with `count` (may exceed capacity) and the given points; returns the
+        // grasp frame that answers it as (status, count, rejected).
+        let exchange = |seq: u64, count: u32, points: &[[f32; 3]]| -> (u32, u32, u32) {
+            let mut s = publisher.loan_uninit().unwrap();
+            let s = unsafe {
+                let p = s.payload_mut().as_mut_ptr();
+                (*p).seq = seq;
+                (*p).stamp_ns = eipc::now_ns();
+                (*p).frame_id = eipc::frame_id("test");
+                (*p).count = count;
+                (*p)._pad = 0;
+                (std::ptr::addr_of_mut!((*p).points) as *mut [f32; 3]).copy_from_nonoverlapping(points.as_ptr(), points.len());
+                s.assume_init()
+            };
+            s.send().unwrap();
+            notifier.notify().unwrap();
+            let deadline = Instant::now() + Duration::from_secs(10);
+            loop {
+                assert!(Instant::now() < deadline, "no answer to frame {seq}: {}", t.log("serve.log"));
+                let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+                while let Some(g) = subscriber.receive().unwrap() {
+                    if g.payload().source_seq == seq {
+                        let f = g.payload();
+                        return (f.status, f.count, f.rejected);
+                    }
+                }
+            }
+        };
+
+        let over = (eipc::MAX_CLOUD_POINTS + 1) as u32;
+        assert_eq!(exchange(0, over, &[]), (eipc::STATUS_REFUSED, 0, 1), "count over capacity");
+        let mut nan = good.clone();
+        nan[1234][2] = f32::NAN;
+        assert_eq!(exchange(1, nan.len() as u32, &nan), (eipc::STATUS_REFUSED, 0, 2), "NaN point");
+        let (status, count, rejected) = exchange(2, good.len() as u32, &good);
+        assert_eq!((status, rejected), (eipc::STATUS_OK, 2), "serving goes on after refusals");
+        assert!(count > 0);
+        assert!(t.alive(serve));
+        let log = t.log("serve.log");
+        assert!(log.contains("exceeds") && log.contains("not finite"), "{log}");
+    }
+
+    /// IPC and end-to-end latency over many frames, three processes (benches/README.md, "IPC
+    /// latency"): `cargo test -p econgrasp-runtime --test integration ipc::latency -- --ignored
+    /// --nocapture`; ECONGRASP_IPC_FRAMES (default 3000) and ECONGRASP_IPC_RATE (Hz, default 200).
+    #[test]
+    #[ignore]
+    fn latency() {
+        let var = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+        let (frames, rate) = (var("ECONGRASP_IPC_FRAMES", "3000"), var("ECONGRASP_IPC_RATE", "200"));
+        let n: usize = frames.parse().unwrap();
+        let mut t = Setup::sized("lat", 1024, 64, 1500);
+        let serve = t.serve();
+        let c = t.controller(&["--frames", &frames, "--give-up", "20", "--timeout", "5"], "controller.log");
+        std::thread::sleep(Duration::from_millis(300));
+        let extra = (n + n / 5 + 100).to_string();
+        t.publish(&rate, &extra);
+        let (code, out) = t.finish(c, Duration::from_secs(600));
+        assert_eq!(code, Some(0), "{}\n{}", t.log("controller.log"), t.log("serve.log"));
+        t.terminate(serve);
+        let _ = t.finish(serve, Duration::from_secs(5));
+        println!("latency: {}", out.trim());
+        println!("serve: {}", t.log("serve.log").lines().last().unwrap_or(""));
+    }
+}

@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use econgrasp_runtime::grasp::Grasp;
-use econgrasp_runtime::ipc::{self, GraspFrame};
+use econgrasp_runtime::ipc::{self, GraspFrame, Wake};
+use econgrasp_runtime::output;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
@@ -108,18 +109,21 @@ fn command(base_from_camera: &Isometry3<f64>, g: &Grasp) -> Command {
     }
 }
 
-fn frame_json(f: &GraspFrame, cmd: Option<&Command>, age_ms: f64) -> serde_json::Value {
+/// One frame as JSON; each grasp in `runtime detect --json`'s form (the same numbers print the
+/// same), so scripts and tests can compare the two.
+fn frame_json(
+    f: &GraspFrame,
+    cmd: Option<&Command>,
+    age_ms: f64,
+    stale: bool,
+) -> serde_json::Value {
     let grasps: Vec<serde_json::Value> = f.grasps[..f.count as usize]
         .iter()
-        .map(|row| {
-            let g = Grasp::from_array(row);
-            serde_json::json!({"score": g.score, "width": g.width, "height": g.height, "depth": g.depth,
-                               "rotation": g.rotation, "translation": g.translation})
-        })
+        .map(|row| output::grasp_json(&Grasp::from_array(row)))
         .collect();
     serde_json::json!({
         "seq": f.seq, "source_seq": f.source_seq, "status": f.status,
-        "compute_ms": f.compute_ns as f64 * 1e-6, "age_ms": age_ms,
+        "compute_ms": f.compute_ns as f64 * 1e-6, "age_ms": age_ms, "stale": stale,
         "skipped": f.skipped, "rejected": f.rejected,
         "grasps": grasps,
         "command": cmd.map(|c| serde_json::json!({
@@ -158,12 +162,14 @@ fn run(a: Args) -> Result<()> {
     let mut received = 0usize;
     let mut last_frame = Instant::now();
     let mut silent_reported = false;
+    let mut last_seq: Option<u64> = None;
+    let mut missed = 0u64;
 
     'outer: loop {
-        listener
-            .timed_wait(|_| {}, timeout.min(Duration::from_millis(200)))
-            .map_err(|e| anyhow::anyhow!("waiting: {e:?}"))?;
-        if ipc::termination_requested(&node) {
+        // Event-driven: sleeps until `runtime serve` notifies (or a short timeout for the
+        // silence check and signals).
+        if ipc::wait(&node, &listener, timeout.min(Duration::from_millis(200)))? == Wake::Terminate
+        {
             break;
         }
         while let Some(sample) = sub
@@ -181,6 +187,12 @@ fn run(a: Args) -> Result<()> {
                 continue;
             }
             received += 1;
+            // Grasp frames are numbered by the runtime; a gap means this controller was too slow
+            // (the buffer keeps the newest) or the runtime restarted (seq back to 0).
+            if let Some(prev) = last_seq {
+                missed += f.seq.saturating_sub(prev + 1);
+            }
+            last_seq = Some(f.seq);
             last_frame = Instant::now();
             if silent_reported {
                 eprintln!("controller: runtime is back");
@@ -195,10 +207,11 @@ fn run(a: Args) -> Result<()> {
             // Grasps arrive best first.
             let best =
                 (f.count > 0).then(|| command(&base_from_camera, &Grasp::from_array(&f.grasps[0])));
+            let stale = age_ms > a.max_age_ms;
             if a.once || limit.is_none() {
                 if a.json {
-                    println!("{}", frame_json(f, best.as_ref(), age_ms));
-                } else if age_ms > a.max_age_ms {
+                    println!("{}", frame_json(f, best.as_ref(), age_ms, stale));
+                } else if stale {
                     println!(
                         "frame {}: STALE (camera frame {:.1} ms old), not executed",
                         f.seq, age_ms
@@ -240,7 +253,7 @@ fn run(a: Args) -> Result<()> {
         ipc_us.sort_by(f64::total_cmp);
         e2e_ms.sort_by(f64::total_cmp);
         let stats = serde_json::json!({
-            "frames": received,
+            "frames": received, "missed": missed,
             "ipc_us": {"p50": ipc::percentile(&ipc_us, 50.0), "p99": ipc::percentile(&ipc_us, 99.0), "max": ipc_us.last()},
             "end_to_end_ms": {"p50": ipc::percentile(&e2e_ms, 50.0), "p99": ipc::percentile(&e2e_ms, 99.0), "max": e2e_ms.last()},
         });

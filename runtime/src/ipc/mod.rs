@@ -157,12 +157,26 @@ pub fn grasp_service(base: &str) -> String {
 /// The iceoryx2 configuration: `ECONGRASP_IPC_PREFIX` isolates a set of processes (tests use a
 /// unique prefix each so that parallel runs never meet).
 pub fn config() -> anyhow::Result<Config> {
+    config_with_prefix(std::env::var("ECONGRASP_IPC_PREFIX").ok().as_deref())
+}
+
+/// The iceoryx2 configuration with an explicit prefix (`None`: iceoryx2's default), for
+/// processes that host several isolated sets, e.g. tests running in parallel threads.
+pub fn config_with_prefix(prefix: Option<&str>) -> anyhow::Result<Config> {
     let mut config = Config::default();
-    if let Ok(prefix) = std::env::var("ECONGRASP_IPC_PREFIX") {
+    if let Some(prefix) = prefix {
         config.global.prefix = FileName::new(prefix.as_bytes())
-            .map_err(|e| anyhow::anyhow!("bad ECONGRASP_IPC_PREFIX {prefix:?}: {e:?}"))?;
+            .map_err(|e| anyhow::anyhow!("bad IPC prefix {prefix:?}: {e:?}"))?;
     }
     Ok(config)
+}
+
+/// A node with an explicit prefix; unlike [`node`] it leaves the process's signal handling alone.
+pub fn node_with_prefix(prefix: &str) -> anyhow::Result<Node<ipc::Service>> {
+    NodeBuilder::new()
+        .config(&config_with_prefix(Some(prefix))?)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))
 }
 
 /// Creates this process's node and installs iceoryx2's SIGINT/SIGTERM handlers at once (they
