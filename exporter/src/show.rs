@@ -7,9 +7,13 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Dataset folder written by `exporter synth`.
+    /// Dataset root in the GraspNet-1Billion layout (as `exporter synth` writes it, or the real
+    /// dataset): `scenes/scene_%04d/<camera>/{depth,label,meta}`, with `grasp_label/` and
+    /// `collision_label/` for the label points.
     #[arg(long)]
     pub data: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "kinect")]
+    pub camera: crate::graspnet::Camera,
     #[arg(long, default_value_t = 0)]
     pub scene: usize,
     #[arg(long, default_value_t = 0)]
@@ -193,10 +197,110 @@ pub fn run(a: Args) -> Result<()> {
         );
         return Ok(());
     }
-    let _data = a
+    let data = a
         .data
         .context("--data DIR is required (or --demo-seed S for a synthetic scene)")?;
-    anyhow::bail!("reading a dataset folder waits for the dataset format (dataset.rs)")
+    let (img, note) = picture_of_graspnet_frame(&data, a.scene as u32, a.camera, a.view)?;
+    img.write_png(&a.out)?;
+    println!("wrote {} ({note})", a.out.display());
+    Ok(())
+}
+
+/// The picture of frame `view` of scene `scene` in a GraspNet-layout root: depth, label image,
+/// and the visible label points of every object coloured by point graspness (normalised by
+/// the frame's maximum). Without label files the points are left out; the returned note says
+/// what was drawn.
+pub fn picture_of_graspnet_frame(
+    root: &Path,
+    scene: u32,
+    camera: crate::graspnet::Camera,
+    view: usize,
+) -> Result<(RgbImage, String)> {
+    use crate::graspnet as gn;
+    let f = gn::read_frame(root, scene, camera, view)
+        .with_context(|| format!("scene {scene} view {view}"))?;
+    let k = f.meta.intrinsic;
+    let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
+    let points = match frame_label_points(root, scene, camera, &f) {
+        Ok((pts, g)) => {
+            let gmax = g.iter().copied().fold(0f64, f64::max);
+            let w = f.width as usize;
+            let mut out = Vec::new();
+            for (p, &gv) in pts.iter().zip(&g) {
+                if p[2] <= 0.0 {
+                    continue;
+                }
+                let u = fx * p[0] as f64 / p[2] as f64 + cx;
+                let v = fy * p[1] as f64 / p[2] as f64 + cy;
+                let (ui, vi) = (u.round() as i64, v.round() as i64);
+                if ui < 0 || vi < 0 || ui >= f.width as i64 || vi >= f.height as i64 {
+                    continue;
+                }
+                // Visible: not behind the measured surface by more than 1 cm.
+                let d = f.depth[vi as usize * w + ui as usize];
+                if d == 0 || (p[2] as f64 * f.meta.factor_depth) > d as f64 + 10.0 {
+                    continue;
+                }
+                let g = if gmax > 0.0 { gv / gmax } else { 0.0 };
+                out.push((u as f32, v as f32, g as f32));
+            }
+            out
+        }
+        Err(e) => {
+            let img = render_picture(&f.depth, &f.label, f.width, f.height, &[])?;
+            return Ok((img, format!("no label points: {e:#}")));
+        }
+    };
+    let img = render_picture(&f.depth, &f.label, f.width, f.height, &points)?;
+    let note = format!("{} visible label points", points.len());
+    Ok((img, note))
+}
+
+/// Label points of a frame (camera frame) and their point graspness, from the root's dense
+/// labels, scene collisions and the frame's object poses.
+fn frame_label_points(
+    root: &Path,
+    scene: u32,
+    camera: crate::graspnet::Camera,
+    f: &crate::graspnet::Frame,
+) -> Result<(Vec<[f32; 3]>, Vec<f64>)> {
+    use crate::graspnet as gn;
+    let ids = gn::scene_object_order(root, scene, camera)?;
+    ensure!(
+        ids.len() == f.meta.poses.len(),
+        "{} objects but {} poses",
+        ids.len(),
+        f.meta.poses.len()
+    );
+    let mut z = gn::npz::Npz::open(&gn::scene_collision_path(root, scene))?;
+    let mut labels = Vec::with_capacity(ids.len());
+    let mut cols = Vec::with_capacity(ids.len());
+    for (i, &id) in ids.iter().enumerate() {
+        let l = gn::read_object_labels(root, id)?;
+        cols.push(gn::read_scene_collision_of(&mut z, i, l.num_points())?);
+        labels.push(l);
+    }
+    let objects: Vec<_> = labels
+        .iter()
+        .zip(&cols)
+        .map(|(l, c)| (l, c.as_slice()))
+        .collect();
+    let poses: Vec<[[f64; 4]; 4]> = f
+        .meta
+        .poses
+        .iter()
+        .map(|p| {
+            let mut m = [[0f64; 4]; 4];
+            for r in 0..3 {
+                for c in 0..4 {
+                    m[r][c] = p[r][c] as f64;
+                }
+            }
+            m[3][3] = 1.0;
+            m
+        })
+        .collect();
+    crate::economic::frame_label_points(&objects, &poses)
 }
 
 #[cfg(test)]

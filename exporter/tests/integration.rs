@@ -308,6 +308,68 @@ mod scenes {
         assert!(f.workspace.iter().filter(|&&m| m).count() > 100);
     }
 
+    /// A synthetic scene written in the GraspNet layout (with made-up dense labels whose
+    /// graspness grows with the point index) and drawn by `exporter show`'s picture function.
+    #[test]
+    fn show_draws_a_graspnet_layout_frame() {
+        use econgrasp_exporter::graspnet as gn;
+        use econgrasp_exporter::labels::{DenseLabels, GRASPS_PER_POINT};
+        let set = ObjectSet::procedural(3, 4).unwrap();
+        let cfg = SceneConfig {
+            num_objects: (3, 3),
+            intrinsics: Intrinsics::KINECT.downscaled(4),
+            trajectory: Trajectory {
+                num_views: 2,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let s = Scene::generate(&set, &[0, 1, 2], &cfg, 9).unwrap();
+        let ids: Vec<u32> = s.objects.iter().map(|o| o.object as u32).collect();
+        let g =
+            layout::to_graspnet_scene(&s, &set, 0, &ids, gn::Camera::Kinect, &NoiseModel::kinect())
+                .unwrap();
+        let root = std::env::temp_dir().join(format!("econgrasp_show_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        gn::write_scene(&root, &g).unwrap();
+        let mut cols = Vec::new();
+        for (i, o) in s.objects.iter().enumerate() {
+            let pts: Vec<[f32; 3]> = set[o.object]
+                .mesh
+                .vertices
+                .iter()
+                .step_by(7)
+                .copied()
+                .collect();
+            let np = pts.len();
+            let mut scores = vec![-1f32; np * GRASPS_PER_POINT];
+            for p in 0..np {
+                for gi in 0..(GRASPS_PER_POINT * p / np) {
+                    scores[p * GRASPS_PER_POINT + gi] = 0.2;
+                }
+            }
+            let l = DenseLabels {
+                points: pts,
+                scores,
+                widths: vec![0.05; np * GRASPS_PER_POINT],
+            };
+            gn::write_object_labels(&root, ids[i], &l).unwrap();
+            cols.push((np, vec![false; np * GRASPS_PER_POINT]));
+        }
+        let refs: Vec<(usize, &[bool])> = cols.iter().map(|(n, c)| (*n, c.as_slice())).collect();
+        gn::write_scene_collision(&root, 0, &refs).unwrap();
+        let (img, note) =
+            econgrasp_exporter::show::picture_of_graspnet_frame(&root, 0, gn::Camera::Kinect, 1)
+                .unwrap();
+        assert_eq!((img.width, img.height), (320, 180));
+        let n: usize = note.split_whitespace().next().unwrap().parse().unwrap_or(0);
+        assert!(n >= 10, "{note}");
+        let out = root.join("x.png");
+        img.write_png(&out).unwrap();
+        assert!(std::fs::metadata(&out).unwrap().len() > 1000);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
     /// Timing (run with `--ignored --nocapture`): one 1280×720 and one 640×360 frame of a
     /// 5-object YCB scene.
     #[test]

@@ -20,6 +20,7 @@
 //! ```
 
 pub mod camera;
+pub mod layout;
 pub mod noise;
 pub mod placement;
 pub mod render;

@@ -62,7 +62,7 @@ impl NoiseModel {
         let d = &img.depth;
         let mut out = vec![0u16; w * h];
         out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
-            for u in 0..w {
+            for (u, px) in row.iter_mut().enumerate() {
                 let i = v * w + u;
                 let z = d[i];
                 if z <= 0.0 || z < self.min_depth || z > self.max_depth {
@@ -90,7 +90,7 @@ impl NoiseModel {
                 }
                 let sigma = self.sigma_base + self.sigma_quad * (z - 0.4) * (z - 0.4);
                 let zn = z + sigma * gaussian(mix64(hsh ^ 0xA5A5), mix64(hsh ^ 0x3C3C));
-                row[u] = quantize_mm(zn);
+                *px = quantize_mm(zn);
             }
         });
         out
