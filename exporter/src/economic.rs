@@ -99,6 +99,10 @@ pub fn effective_mu(score: f32, collides: bool) -> f32 {
 /// The rules for one label point. `mu` is the effective μ of its 14,400 grasps (see
 /// [`effective_mu`]), `widths` their widths, both in dense order (view, angle, depth). Returns
 /// `None` when point pruning drops the point.
+///
+/// # Panics
+/// When a slice is not 14,400 long (a caller bug: the tables are built by this crate; scene-level
+/// entry points check sizes and return errors).
 pub fn point_labels(mu: &[f32], widths: &[f32]) -> Option<PointLabels> {
     assert_eq!(
         mu.len(),
@@ -185,6 +189,9 @@ pub fn point_labels(mu: &[f32], widths: &[f32]) -> Option<PointLabels> {
 ///    one, which is the view's best; later ones cannot change it.
 ///
 /// Grasps never asked about keep μ as if free; the argument above shows this changes nothing.
+///
+/// # Panics
+/// When a slice is not 14,400 long, like [`point_labels`].
 pub fn point_labels_lazy(
     scores: &[f32],
     widths: &[f32],
