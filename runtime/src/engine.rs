@@ -205,6 +205,15 @@ impl Engine {
     pub fn head_timings(&self) -> &[(&'static str, Duration)] {
         &self.hws.timings
     }
+    /// The backbone's buffers of the last frame: per-stage features and the kernel maps
+    /// (read by `runtime bench` for FLOP counts and the int8-vs-f32 error report).
+    pub fn backbone_workspace(&self) -> &BackboneWorkspace {
+        &self.bws
+    }
+    /// The heads' outputs of the last frame, per seed (read by `runtime bench`).
+    pub fn heads_workspace(&self) -> &HeadsWorkspace {
+        &self.hws
+    }
 
     /// Grasps for one cloud (camera frame, metres), best first.
     pub fn detect(&mut self, cloud: &[[f32; 3]]) -> Result<&[Grasp], DetectError> {

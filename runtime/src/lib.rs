@@ -5,6 +5,7 @@
 //! the kernels and the preallocated [`engine::Engine`].
 
 pub mod backbone;
+pub mod bench;
 pub mod collision;
 pub mod cylinder;
 pub mod decode;

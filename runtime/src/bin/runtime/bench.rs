@@ -1,6 +1,504 @@
-#[derive(clap::Args)]
-pub struct Args {}
+//! `runtime bench`: per-stage latency percentiles, allocations per frame, peak memory, the work
+//! per frame and the achieved GFLOP/s of one model on one frame (a file, or a synthetic
+//! tabletop), plus `--compare-int8`, the int8-vs-f32 error report on the same weights.
+//!
+//! Allocations are counted by this binary's global allocator: a relaxed flag test per
+//! allocation when not benchmarking, a relaxed counter increment while `bench` runs.
 
-pub fn run(_a: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`runtime bench` is not implemented yet")
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use econgrasp_runtime::bench::{self, Summary};
+use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
+use econgrasp_runtime::input::{self, DepthImage, Intrinsics};
+use econgrasp_runtime::kernels;
+use econgrasp_runtime::model_format::Model;
+use serde_json::json;
+
+/// The system allocator, counting allocations (and reallocations) while [`COUNTING`] is set.
+struct CountingAlloc;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for CountingAlloc {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc_zeroed(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
+
+fn allocs() -> u64 {
+    ALLOCS.load(Ordering::SeqCst)
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model file (safetensors from `exporter init` or training).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Point cloud (PLY, NPY) or depth PNG (with --intrinsics); default: a synthetic tabletop.
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Depth PNG intrinsics fx,fy,cx,cy (pixels).
+    #[arg(long)]
+    pub intrinsics: Option<Intrinsics>,
+    /// Depth units per metre of a depth PNG.
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f32,
+    /// Workspace mask PNG for a depth PNG (nonzero = keep).
+    #[arg(long)]
+    pub workspace_mask: Option<PathBuf>,
+    /// Workspace box in the camera frame: xmin,xmax,ymin,ymax,zmin,zmax (metres).
+    #[arg(long, value_parser = crate::detect::parse_workspace)]
+    pub workspace: Option<[f32; 6]>,
+    /// Measured frames.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    /// Unmeasured frames first (allocations are counted after these).
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Threads for the large products (default: ECONGRASP_THREADS or all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Sample seeds from every point, ignoring the graspness mask (worst case: all M seeds).
+    #[arg(long)]
+    pub all_seeds: bool,
+    /// GraspNet NMS (0.03 m, 30°).
+    #[arg(long)]
+    pub nms: bool,
+    /// Model-free collision filter against the input cloud.
+    #[arg(long)]
+    pub collision: bool,
+    /// Keep the K best grasps.
+    #[arg(long, default_value_t = 50)]
+    pub top: usize,
+    /// Instead of timing: run the same weights as f32 and int8 on the frame (all seeds) and
+    /// report each layer's output error and the decoded grasps' agreement.
+    #[arg(long)]
+    pub compare_int8: bool,
+    /// Print JSON (for scripts) instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The frame as the engine receives it: a fixed cloud, or a depth image converted every frame.
+enum Frame {
+    Cloud(Vec<[f32; 3]>),
+    Depth {
+        image: DepthImage,
+        mask: Option<Vec<u8>>,
+        k: Intrinsics,
+        scale: f32,
+        /// Preallocated `w·h` points.
+        points: Vec<[f32; 3]>,
+    },
+}
+
+impl Frame {
+    fn load(a: &Args, model: &Model) -> Result<(Frame, String)> {
+        let Some(path) = &a.input else {
+            let n = (3 * model.arch().num_points).max(30_000);
+            return Ok((
+                Frame::Cloud(bench::synthetic_tabletop(n)),
+                format!("synthetic tabletop ({n} points)"),
+            ));
+        };
+        let is_png = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+        let name = path.display().to_string();
+        if !is_png {
+            return Ok((Frame::Cloud(input::read_points(path, None)?), name));
+        }
+        let Some(k) = a.intrinsics else {
+            bail!("{name} is a depth PNG: give --intrinsics fx,fy,cx,cy");
+        };
+        if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
+            bail!("--depth-scale must be finite and > 0");
+        }
+        let image = input::read_depth_png(path)?;
+        let mask = match &a.workspace_mask {
+            Some(m) => {
+                let (w, h, data) = input::read_mask_png(m)?;
+                if (w, h) != (image.width, image.height) {
+                    bail!(
+                        "mask {} is {w}×{h}, the depth image {}×{}",
+                        m.display(),
+                        image.width,
+                        image.height
+                    );
+                }
+                Some(data)
+            }
+            None => None,
+        };
+        let points = vec![[0f32; 3]; image.width * image.height];
+        Ok((
+            Frame::Depth {
+                image,
+                mask,
+                k,
+                scale: a.depth_scale,
+                points,
+            },
+            name,
+        ))
+    }
+
+    /// The frame's points (a depth frame is converted again, in place).
+    fn points(&mut self) -> &[[f32; 3]] {
+        match self {
+            Frame::Cloud(c) => c,
+            Frame::Depth {
+                image,
+                mask,
+                k,
+                scale,
+                points,
+            } => {
+                let n = input::depth_to_points_into(
+                    &image.data,
+                    image.width,
+                    image.height,
+                    k,
+                    *scale,
+                    mask.as_deref(),
+                    points,
+                );
+                &points[..n]
+            }
+        }
+    }
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// Peak resident set (VmHWM) in bytes.
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let l = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = l.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn loadavg() -> Option<[f64; 3]> {
+    let s = std::fs::read_to_string("/proc/loadavg").ok()?;
+    let v: Vec<f64> = s
+        .split_whitespace()
+        .take(3)
+        .filter_map(|t| t.parse().ok())
+        .collect();
+    v.try_into().ok()
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.frames == 0 {
+        bail!("--frames must be at least 1");
+    }
+    if let Some(t) = a.threads {
+        if t == 0 {
+            bail!("--threads must be at least 1");
+        }
+        kernels::set_threads(t);
+    }
+    let model = Model::load(&a.model).with_context(|| format!("loading {}", a.model.display()))?;
+    let (mut frame, source) = Frame::load(&a, &model).context("reading the input")?;
+    if a.compare_int8 {
+        return compare(&a, &model, frame.points().to_vec(), &source);
+    }
+    let opts = DetectOptions {
+        top_k: a.top,
+        nms: a.nms,
+        collision: a.collision,
+        workspace: a.workspace,
+        all_seeds: a.all_seeds,
+    };
+    let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
+    let depth_input = matches!(frame, Frame::Depth { .. });
+
+    // Stage names, in pipeline order; timings are copied into preallocated sample vectors.
+    let mut names: Vec<String> = Vec::new();
+    if depth_input {
+        names.push("depth to points".into());
+    }
+    for (e, _) in engine.timings() {
+        match *e {
+            "input" => names.push("crop+sample".into()),
+            "backbone" => names.extend(
+                engine
+                    .backbone_timings()
+                    .iter()
+                    .map(|(s, _)| format!("backbone/{s}")),
+            ),
+            "heads" => names.extend(
+                engine
+                    .head_timings()
+                    .iter()
+                    .map(|(s, _)| format!("heads/{s}")),
+            ),
+            e => names.push(e.to_string()),
+        }
+    }
+    names.push("total".into());
+    let mut samples: Vec<Vec<f64>> = names.iter().map(|_| Vec::with_capacity(a.frames)).collect();
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+
+    let mut one = |engine: &mut Engine, record: Option<&mut Vec<Vec<f64>>>| -> Result<()> {
+        let t0 = Instant::now();
+        let pts = frame.points();
+        let t_conv = t0.elapsed();
+        engine.detect(pts)?;
+        let total = t0.elapsed();
+        let Some(rec) = record else { return Ok(()) };
+        let st = engine.stats();
+        let mut i = 0;
+        let mut put = |v: f64| {
+            rec[i].push(v);
+            i += 1;
+        };
+        if depth_input {
+            put(ms(t_conv));
+        }
+        for (e, d) in engine.timings() {
+            match *e {
+                "backbone" => {
+                    for (_, d) in engine.backbone_timings() {
+                        put(if st.voxels > 0 { ms(*d) } else { 0.0 });
+                    }
+                }
+                "heads" => {
+                    for (_, d) in engine.head_timings() {
+                        put(if st.seeds > 0 { ms(*d) } else { 0.0 });
+                    }
+                }
+                _ => put(ms(*d)),
+            }
+        }
+        put(ms(total));
+        Ok(())
+    };
+
+    for _ in 0..a.warmup {
+        one(&mut engine, None)?;
+    }
+    ALLOCS.store(0, Ordering::SeqCst);
+    COUNTING.store(true, Ordering::SeqCst);
+    for _ in 0..a.frames {
+        one(&mut engine, Some(&mut samples))?;
+    }
+    COUNTING.store(false, Ordering::SeqCst);
+    let n_alloc = allocs();
+
+    let stats = engine.stats();
+    let flops = bench::frame_flops(&engine);
+    let summaries: Vec<Summary> = samples.iter_mut().map(|s| Summary::of(s)).collect();
+    let total = *summaries.last().expect("total is always recorded");
+    let gflop = flops.total as f64 / 1e9;
+    let gflops = if total.p50 > 0.0 {
+        gflop / (total.p50 / 1e3)
+    } else {
+        0.0
+    };
+    let rss = peak_rss().unwrap_or(0);
+    let model_bytes = model.file_bytes() as u64;
+    let rss_limit = 2 * model_bytes + 64 * 1024 * 1024;
+    let ratio = if total.p50 > 0.0 {
+        total.p99 / total.p50
+    } else {
+        0.0
+    };
+    let per_frame = n_alloc as f64 / a.frames as f64;
+
+    if a.json {
+        let stages: Vec<_> = names
+            .iter()
+            .zip(&summaries)
+            .map(|(n, s)| {
+                json!({"name": n, "p50_ms": s.p50, "p90_ms": s.p90, "p99_ms": s.p99,
+                                 "mean_ms": s.mean, "min_ms": s.min, "max_ms": s.max})
+            })
+            .collect();
+        let v = json!({
+            "model": a.model.display().to_string(),
+            "preset": model.preset(),
+            "quantization": model.quantization().as_str(),
+            "model_bytes": model_bytes,
+            "input": source,
+            "frames": a.frames,
+            "warmup": a.warmup,
+            "threads": kernels::threads(),
+            "kernel_path": kernels::active_path(),
+            "cpu": cpu_model(),
+            "loadavg": loadavg(),
+            "options": {"all_seeds": a.all_seeds, "nms": a.nms, "collision": a.collision, "top": a.top},
+            "stats": {
+                "input_points": stats.input_points, "sampled_points": stats.sampled_points,
+                "voxels": stats.voxels, "graspable_points": stats.graspable_points,
+                "seeds": stats.seeds, "max_seeds": model.arch().num_seeds, "grasps": stats.grasps,
+            },
+            "stages": stages,
+            "total_ms": total,
+            "p99_over_p50": ratio,
+            "allocations_total": n_alloc,
+            "allocations_per_frame": per_frame,
+            "peak_rss_bytes": rss,
+            "rss_limit_bytes": rss_limit,
+            "rss_within_limit": rss <= rss_limit,
+            "gflop_per_frame": gflop,
+            "gflops_achieved": gflops,
+            "flops": flops,
+        });
+        println!("{v}");
+        return Ok(());
+    }
+
+    println!(
+        "model     {} ({}, {}, {:.1} MB)",
+        a.model.display(),
+        model.preset(),
+        model.quantization(),
+        model_bytes as f64 / 1e6
+    );
+    println!("input     {source}");
+    println!(
+        "cpu       {} | kernels {} | {} threads | load {}",
+        cpu_model(),
+        kernels::active_path(),
+        kernels::threads(),
+        loadavg().map_or("?".into(), |l| format!(
+            "{:.2} {:.2} {:.2}",
+            l[0], l[1], l[2]
+        ))
+    );
+    println!(
+        "frame     {} points → {} sampled, {} voxels, {} graspable points, {} / {} seeds{}, {} grasps",
+        stats.input_points,
+        stats.sampled_points,
+        stats.voxels,
+        stats.graspable_points,
+        stats.seeds,
+        model.arch().num_seeds,
+        if a.all_seeds { " (--all-seeds)" } else { "" },
+        stats.grasps
+    );
+    println!(
+        "frames    {} measured after {} warm-up\n",
+        a.frames, a.warmup
+    );
+    println!(
+        "{:<28} {:>9} {:>9} {:>9}",
+        "stage (ms)", "p50", "p90", "p99"
+    );
+    for (n, s) in names.iter().zip(&summaries) {
+        if n == "total" {
+            println!("{}", "-".repeat(58));
+        }
+        println!("{n:<28} {:>9.3} {:>9.3} {:>9.3}", s.p50, s.p90, s.p99);
+    }
+    println!();
+    println!("p99 / p50            {ratio:.3}");
+    println!(
+        "allocations / frame  {per_frame} ({n_alloc} in {} frames)",
+        a.frames
+    );
+    println!(
+        "peak RSS             {:.1} MB (limit 2 × model + 64 MB = {:.1} MB: {})",
+        rss as f64 / 1e6,
+        rss_limit as f64 / 1e6,
+        if rss <= rss_limit { "ok" } else { "over" }
+    );
+    println!("work                 {gflop:.3} GFLOP / frame, {gflops:.1} GFLOP/s at p50");
+    Ok(())
+}
+
+fn compare(a: &Args, model: &Model, cloud: Vec<[f32; 3]>, source: &str) -> Result<()> {
+    let r = bench::compare_int8(model, &cloud)?;
+    if a.json {
+        let v = json!({
+            "model": a.model.display().to_string(),
+            "preset": model.preset(),
+            "source_quantization": model.quantization().as_str(),
+            "input": source,
+            "kernel_path": kernels::active_path(),
+            "report": r,
+        });
+        println!("{v}");
+        return Ok(());
+    }
+    println!(
+        "int8 vs f32: {} ({}, weights from a {} file), {source}, kernels {}, all {} seeds",
+        a.model.display(),
+        model.preset(),
+        model.quantization(),
+        kernels::active_path(),
+        r.grasps.seeds
+    );
+    println!(
+        "\n{:<28} {:>11} {:>11} {:>11}",
+        "layer output", "max |err|", "max |f32|", "relative"
+    );
+    for l in &r.layers {
+        println!(
+            "{:<28} {:>11.3e} {:>11.3e} {:>11.3e}",
+            l.layer, l.max_abs, l.max_ref, l.rel_max_abs
+        );
+    }
+    let g = &r.grasps;
+    println!("\ndecoded grasps ({} seeds)", g.seeds);
+    println!(
+        "same view {:.3}  angle {:.3}  depth {:.3}  all three {:.3}  top-50 overlap {:.3}",
+        g.same_view, g.same_angle, g.same_depth, g.same_all, g.top50_overlap
+    );
+    println!(
+        "score |err| max {:.3e} mean {:.3e} (max |f32 score| {:.3e}); width |err| max {:.2} mm mean {:.2} mm",
+        g.score_max_abs,
+        g.score_mean_abs,
+        g.score_max_ref,
+        g.width_max_abs * 1e3,
+        g.width_mean_abs * 1e3
+    );
+    let worst = r
+        .weight_errors
+        .iter()
+        .max_by(|x, y| x.max_rel.total_cmp(&y.max_rel));
+    if let Some(w) = worst {
+        println!(
+            "weights: worst per-layer int8 rounding {} relative {:.2e}",
+            w.layer, w.max_rel
+        );
+    }
+    Ok(())
 }
