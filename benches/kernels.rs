@@ -4,8 +4,14 @@
 //!
 //! `cargo bench --bench kernels` (all paths the CPU supports; single-threaded unless the id says
 //! `threads`). Filter as usual, e.g. `cargo bench --bench kernels -- gemm_int8`.
+//!
+//! `ECONGRASP_BENCH_CLOCK=cpu` times the benchmark thread's own CPU time (Linux
+//! `/proc/thread-self/schedstat`) instead of wall time, which keeps single-threaded figures
+//! meaningful on a machine shared with other jobs; the multi-threaded ids are skipped then.
 
-use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{
+    black_box, criterion_group, criterion_main, Bencher, BenchmarkId, Criterion, Throughput,
+};
 use econgrasp_runtime::kernels::{self, pool::ThreadPool, portable, PackedMatrix, Path};
 use std::collections::HashMap;
 use std::time::Duration;
@@ -34,6 +40,33 @@ fn quantize(w: &[f32], cout: usize) -> (Vec<i8>, Vec<f32>) {
         .map(|(i, v)| (v / s[i % cout]).round().clamp(-127.0, 127.0) as i8)
         .collect();
     (q, s)
+}
+
+/// Nanoseconds this thread has run on a CPU.
+fn thread_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .expect("/proc/thread-self/schedstat (ECONGRASP_BENCH_CLOCK=cpu needs Linux)")
+}
+
+fn cpu_clock() -> bool {
+    std::env::var("ECONGRASP_BENCH_CLOCK").is_ok_and(|v| v == "cpu")
+}
+
+/// `b.iter(f)`, on the thread's CPU clock when `ECONGRASP_BENCH_CLOCK=cpu`.
+fn run(b: &mut Bencher, mut f: impl FnMut()) {
+    if cpu_clock() {
+        b.iter_custom(|iters| {
+            let t0 = thread_cpu_ns();
+            for _ in 0..iters {
+                f();
+            }
+            Duration::from_nanos(thread_cpu_ns() - t0)
+        })
+    } else {
+        b.iter(f)
+    }
 }
 
 fn paths() -> Vec<Path> {
@@ -77,18 +110,22 @@ fn bench_dense(c: &mut Criterion) {
                     PackedMatrix::from_f32_on(p, cin, cout, &w)
                 };
                 g.bench_with_input(BenchmarkId::new(m.kernel_name(), &shape), &m, |b, m| {
-                    b.iter(|| m.matmul_with(None, black_box(&x), rows, &mut y, false))
+                    run(b, || {
+                        m.matmul_with(None, black_box(&x), rows, &mut y, false)
+                    })
                 });
-                if p == Path::best() {
+                if p == Path::best() && !cpu_clock() {
                     let id = format!("{}-threads{}", m.kernel_name(), pool.threads());
                     g.bench_with_input(BenchmarkId::new(id, &shape), &m, |b, m| {
-                        b.iter(|| m.matmul_with(Some(&pool), black_box(&x), rows, &mut y, false))
+                        run(b, || {
+                            m.matmul_with(Some(&pool), black_box(&x), rows, &mut y, false)
+                        })
                     });
                 }
             }
             if !int8 {
                 g.bench_function(BenchmarkId::new("dense-reference", &shape), |b| {
-                    b.iter(|| {
+                    run(b, || {
                         portable::gemm_f32(
                             rows,
                             cout,
@@ -112,7 +149,7 @@ fn bench_dense(c: &mut Criterion) {
 /// A submanifold 3³ kernel map on a voxelised sphere shell (a surface, like a depth frame's
 /// voxels): per offset, the `(in, out)` pairs in output order; the centre offset is the identity.
 fn shell_kernel_map(target: usize) -> (usize, Vec<(Vec<u32>, Vec<u32>)>) {
-    let r = (target as f32 / (4.0 * std::f32::consts::PI)).sqrt();
+    let r = 1.01 * (target as f32 / (4.0 * std::f32::consts::PI)).sqrt();
     let ri = r.ceil() as i32 + 1;
     let mut vox = Vec::new();
     for x in -ri..=ri {
@@ -195,12 +232,12 @@ fn bench_sparse_conv(c: &mut Criterion) {
                 };
                 let name = mats[0].kernel_name();
                 g.bench_function(BenchmarkId::new(name, &shape), |b| {
-                    b.iter(|| conv(None, &mut y))
+                    run(b, || conv(None, &mut y))
                 });
-                if p == Path::best() {
+                if p == Path::best() && !cpu_clock() {
                     let id = format!("{name}-threads{}", pool.threads());
                     g.bench_function(BenchmarkId::new(id, &shape), |b| {
-                        b.iter(|| conv(Some(&pool), &mut y))
+                        run(b, || conv(Some(&pool), &mut y))
                     });
                 }
             }
@@ -209,7 +246,7 @@ fn bench_sparse_conv(c: &mut Criterion) {
                 let mut a = vec![0f32; n * cin];
                 let mut t = vec![0f32; n * cout];
                 g.bench_function(BenchmarkId::new("dense-reference", &shape), |b| {
-                    b.iter(|| {
+                    run(b, || {
                         y.iter_mut().for_each(|v| *v = 0.0);
                         for (k, (ins, outs)) in maps.iter().enumerate() {
                             let m = ins.len();
@@ -259,7 +296,9 @@ fn bench_gather_step(c: &mut Criterion) {
             PackedMatrix::from_i8_on(p, cin, cout, &q, &s),
         ] {
             g.bench_function(BenchmarkId::new(m.kernel_name(), &shape), |b| {
-                b.iter(|| m.gather_matmul_scatter_add_with(None, black_box(&x), ins, outs, &mut y))
+                run(b, || {
+                    m.gather_matmul_scatter_add_with(None, black_box(&x), ins, outs, &mut y)
+                })
             });
         }
     }

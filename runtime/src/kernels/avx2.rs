@@ -3,6 +3,9 @@
 //! i16, so it is fed `|w|` (u8, ≤ 128) and `sign(a, w)` (i8, |a| ≤ 127): each pair sum is at most
 //! 2·128·127 = 32512 < 32767, hence exact for every int8 weight including −128.
 
+// Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
+#![allow(clippy::needless_range_loop)]
+
 use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
 use std::arch::x86_64::*;
 

@@ -2,6 +2,9 @@
 //! int8 12×32 with VNNI `vpdpbusd` (64 MACs per instruction on `u8 = i8 + 128` activations, the
 //! excess `128·Σq` subtracted at the end). Narrow last panels use one vector and masked stores.
 
+// Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
+#![allow(clippy::needless_range_loop)]
+
 use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
 use std::arch::x86_64::*;
 

@@ -5,6 +5,8 @@
 //! convolution costs nothing beyond the packing every GEMM does; the tile writes through the
 //! optional scatter index straight into the output rows.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::mem::MaybeUninit;
 
 /// Largest `MR` of any micro-kernel (the strip buffers are sized for it).

@@ -8,6 +8,9 @@
 //! the same bits. Error against f32 with the dequantised weights: at most
 //! `sa/2 · Σ_k |q[k][o]|·sw[o]` per output (activation rounding), plus f32 rounding.
 
+// Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
+#![allow(clippy::needless_range_loop)]
+
 /// `max |x|`, in 16 independent lanes so that it vectorises.
 #[inline(always)]
 pub(crate) fn absmax(x: &[f32]) -> f32 {

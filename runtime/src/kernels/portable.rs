@@ -1,6 +1,9 @@
 //! Portable GEMM: plain Rust loops that the compiler vectorises for the baseline target. It is the
 //! reference every SIMD kernel is tested against and the path on CPUs without AVX2.
 
+// Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
+#![allow(clippy::needless_range_loop)]
+
 /// `C[m×n] (+)= A[m×k] · B[k×n]`, all row-major with leading dimensions `lda`, `ldb`, `ldc`.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_f32(
@@ -60,9 +63,12 @@ unsafe fn f32_tile<const MR: usize>(
         }
     }
     for r in 0..MR {
+        // Copy the row out first: indexing `s` by the dynamic `j` would force the whole tile
+        // out of registers (measured: 2x slower).
+        let t: [f32; NR] = s[r];
         let cr = std::slice::from_raw_parts_mut(c[r], nvalid);
         for (j, v) in cr.iter_mut().enumerate() {
-            *v = if accumulate { *v + s[r][j] } else { s[r][j] };
+            *v = if accumulate { *v + t[j] } else { t[j] };
         }
     }
 }
@@ -121,9 +127,10 @@ unsafe fn i8_tile<const MR: usize>(
         }
     }
     for r in 0..MR {
+        let t: [i32; NR] = s[r];
         let cr = std::slice::from_raw_parts_mut(c[r], nvalid);
         for (j, y) in cr.iter_mut().enumerate() {
-            let v = s[r][j] as f32 * (sa[r] * *sw.add(j));
+            let v = t[j] as f32 * (sa[r] * *sw.add(j));
             *y = if accumulate { *y + v } else { v };
         }
     }

@@ -1,6 +1,8 @@
 //! Every SIMD kernel against the portable one and against a naive reference, on odd and typical
 //! sizes, dense and gathered, single- and multi-threaded. Paths this CPU lacks are skipped.
 
+#![allow(clippy::needless_range_loop)]
+
 use super::*;
 
 /// Deterministic pseudo-random numbers in [-1, 1).
