@@ -364,7 +364,9 @@ mod scenes {
         assert_eq!((img.width, img.height), (320, 180));
         let n: usize = note.split_whitespace().next().unwrap().parse().unwrap_or(0);
         assert!(n >= 10, "{note}");
-        let out = root.join("x.png");
+        let out = std::env::var("ECONGRASP_SHOW_OUT")
+            .map(PathBuf::from)
+            .unwrap_or_else(|_| root.join("x.png"));
         img.write_png(&out).unwrap();
         assert!(std::fs::metadata(&out).unwrap().len() > 1000);
         let _ = std::fs::remove_dir_all(&root);
