@@ -953,56 +953,8 @@ mod evaluator {
         }
     }
 
-    /// A single-view cloud of the fixture scene: mesh surface samples and table-top points that a
-    /// camera at the origin sees (ray cast against both meshes), about 2 mm apart.
     pub(super) fn fixture_cloud(dir: &std::path::Path) -> Vec<[f32; 3]> {
-        use econgrasp_exporter::eval::{force_closure::first_crossing, protocol, Vec3};
-        let sc = load_fixture(dir).unwrap();
-        let poses = &sc.frames[0].poses;
-        let shapes: Vec<_> = sc.objects.iter().map(|o| o.mesh.to_trimesh().unwrap()).collect();
-        let visible = |p: Vec3| {
-            let dist = p.norm();
-            let dir = p / dist;
-            shapes.iter().zip(poses).all(|(sh, pose)| {
-                let inv = pose.inverse();
-                let o = inv.apply(&Vec3::zeros());
-                let d = inv.rotation * dir;
-                first_crossing(sh, &o, &d, dist - 1e-3).is_none()
-            })
-        };
-        let mut cloud = Vec::new();
-        for (o, pose) in sc.objects.iter().zip(poses) {
-            for q in protocol::sample_surface(&o.mesh, 2.5e5, 3) {
-                let p = pose.apply(&Vec3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-                if visible(p) {
-                    cloud.push([p.x as f32, p.y as f32, p.z as f32]);
-                }
-            }
-        }
-        let OwnedTable::CameraPoints(table) = &sc.frames[0].table else {
-            panic!()
-        };
-        // Top layer of the table grid (z fastest, last of 6 is the top face), densified 4×.
-        let top: Vec<&[f32; 3]> = table.iter().skip(5).step_by(6).collect();
-        let (ex, ey) = (
-            Vec3::from(top[1].map(|v| v as f64)) - Vec3::from(top[0].map(|v| v as f64)),
-            Vec3::from(top[125].map(|v| v as f64)) - Vec3::from(top[0].map(|v| v as f64)),
-        );
-        for t in &top {
-            let base = Vec3::from(t.map(|v| v as f64));
-            if base.norm() > 0.9 {
-                continue;
-            }
-            for i in 0..4 {
-                for j in 0..4 {
-                    let p = base + ex * (i as f64 / 4.0) + ey * (j as f64 / 4.0);
-                    if (p.x.abs() < 0.25 && p.y.abs() < 0.25) && visible(p) {
-                        cloud.push([p.x as f32, p.y as f32, p.z as f32]);
-                    }
-                }
-            }
-        }
-        cloud
+        load_fixture(dir).unwrap().frames[0].cloud.clone()
     }
 
     /// The antipodal baseline on the fixture scene (a synthetic single-view cloud): prints its AP.
@@ -1012,7 +964,12 @@ mod evaluator {
         let Some(dir) = shared() else { return };
         let cloud = fixture_cloud(&dir);
         let t0 = std::time::Instant::now();
-        let grasps = AntipodalBaseline::new(AntipodalParams::default()).detect(&cloud);
+        // Fewer samples than the default keep the test fast in the dev profile.
+        let params = AntipodalParams {
+            num_samples: 400,
+            ..AntipodalParams::default()
+        };
+        let grasps = AntipodalBaseline::new(params).detect(&cloud);
         let detect = t0.elapsed();
         let (ev, poses, table) = scene(&dir);
         let out = ev
@@ -1038,6 +995,115 @@ mod evaluator {
         );
         assert!(!grasps.is_empty());
         assert!(ok > 0, "no successful baseline grasp");
+    }
+
+
+    /// Evaluation time of one frame (inference excluded) on a 10-object scene with 1,024
+    /// predictions and GraspNet's 93,750 table points; ≤ 50 ms is asserted in --release.
+    #[test]
+    fn eval_time_per_frame() {
+        use econgrasp_exporter::eval::{EvalObject, Vec3};
+        use econgrasp_runtime::views::rotation_from_approach;
+        let Some(dir) = shared() else { return };
+        let sc = load_fixture(&dir).unwrap();
+        let fr = &sc.frames[0];
+        let OwnedTable::CameraPoints(table) = &fr.table else {
+            panic!()
+        };
+        let top: Vec<Vec3> = table
+            .iter()
+            .skip(5)
+            .step_by(6)
+            .map(|p| Vec3::from(p.map(|v| v as f64)))
+            .collect();
+        let (ex, ey) = ((top[1] - top[0]).normalize(), (top[125] - top[0]).normalize());
+        let mut objects: Vec<EvalObject> = Vec::new();
+        let mut poses = Vec::new();
+        for i in 0..10 {
+            let k = i % 2;
+            objects.push(sc.objects[k].clone());
+            let mut p = fr.poses[k];
+            let (gx, gy) = ((i / 2) as f64 - 2.0, (i % 2) as f64 - 0.5);
+            p.translation += ex * (gx * 0.09) + ey * (gy * 0.1);
+            poses.push(p);
+        }
+        let ev = Evaluator::new(&objects).unwrap();
+        let mut state = 12345u64;
+        let mut rnd = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let grasps: Vec<Grasp> = (0..1024)
+            .map(|j| {
+                let c = poses[j % 10].translation;
+                let a = [rnd() - 0.5, rnd() - 0.5, rnd() + 0.2];
+                Grasp {
+                    score: rnd(),
+                    width: 0.02 + 0.08 * rnd(),
+                    height: 0.02,
+                    depth: 0.01 * (1 + (j % 4)) as f32,
+                    rotation: rotation_from_approach(a, rnd() * 3.14),
+                    translation: [
+                        c.x as f32 + 0.1 * (rnd() - 0.5),
+                        c.y as f32 + 0.1 * (rnd() - 0.5),
+                        c.z as f32 + 0.1 * (rnd() - 0.5),
+                    ],
+                    object_id: -1.0,
+                }
+            })
+            .collect();
+        let input = FrameInput {
+            poses: &poses,
+            table: TableRef::CameraPoints(table),
+            grasps: &grasps,
+        };
+        let out = ev.evaluate(&input).unwrap();
+        let runs = 5;
+        let t0 = std::time::Instant::now();
+        for _ in 0..runs {
+            std::hint::black_box(ev.evaluate(&input).unwrap());
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1e3 / runs as f64;
+        println!(
+            "eval time per frame: {ms:.2} ms (10 objects, 1024 grasps -> {} after NMS, {} \
+             evaluated, AP {:.2}){}",
+            out.num_after_nms,
+            out.ranked.len(),
+            out.ap * 100.0,
+            if cfg!(debug_assertions) { " [debug build: not asserted]" } else { "" }
+        );
+        if !cfg!(debug_assertions) {
+            assert!(ms <= 50.0, "evaluating one frame took {ms:.1} ms");
+        }
+    }
+
+
+    /// `exporter eval` on the fixture folder (its given grasps as the label row): the command's
+    /// AP equals graspnetAPI's up to the documented force-closure differences, and --report
+    /// writes the markdown.
+    #[test]
+    fn eval_command_on_fixture() {
+        let Some(dir) = shared() else { return };
+        let out_dir = std::env::temp_dir().join(format!("econgrasp-eval-{}", std::process::id()));
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_exporter"))
+            .args(["eval", "--baseline", "labels", "--json", "--data"])
+            .arg(&dir)
+            .arg("--report")
+            .arg(&out_dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        let row = &j["rows"][0];
+        assert_eq!(row["frames"], 6);
+        let ap = row["ap"].as_f64().unwrap();
+        // graspnetAPI: mean of the six frames' AP = 14.04; ours differs by the linear-SDF artefacts.
+        assert!((10.0..22.0).contains(&ap), "AP {ap}");
+        assert_eq!(j["frames"].as_array().unwrap().len(), 6);
+        let md = std::fs::read_to_string(out_dir.join("README.md")).unwrap();
+        assert!(md.contains("| label grasps | fixture | 6 |"), "{md}");
+        std::fs::remove_dir_all(&out_dir).ok();
     }
 
 }

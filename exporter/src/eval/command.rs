@@ -139,6 +139,8 @@ pub fn load_fixture(dir: &Path) -> Result<SceneData> {
         poses.push(RigidPose::from_row_major(&f32s(&format!("{n}.pose"))?)?);
     }
     let table = fixture_table(f32s("table_points")?);
+    let cloud = view_cloud(&objects, &poses, &table)?;
+    let depth = splat_depth(&cloud, 640, 360, [460.0, 460.0, 320.0, 180.0]);
     let mut frames = Vec::new();
     for f in 0.. {
         let key = format!("frame{f}.grasps_in");
@@ -151,8 +153,13 @@ pub fn load_fixture(dir: &Path) -> Result<SceneData> {
             split: "fixture".into(),
             poses: poses.clone(),
             table: OwnedTable::CameraPoints(table.clone()),
-            cloud: Vec::new(),
-            depth: None,
+            cloud: cloud.clone(),
+            depth: Some(OwnedDepth {
+                width: depth.width,
+                height: depth.height,
+                depth_mm: depth.depth_mm.clone(),
+                k: depth.k,
+            }),
             given: Some(
                 g.chunks_exact(GRASP_LEN)
                     .map(|c| Grasp::from_array(c.try_into().expect("17 floats")))
@@ -167,6 +174,89 @@ pub fn load_fixture(dir: &Path) -> Result<SceneData> {
         objects,
         frames,
     })
+}
+
+/// A single-view cloud for scenes given only as meshes and poses (the fixture): mesh surface
+/// samples (about one per 4 mm²) and table-top points (the grid's top layer, densified 4× per
+/// axis, within 25 cm of the optical axis) that a camera at the origin sees, by ray casts against
+/// every mesh. No sensor noise; it lets the cloud-based baselines run on such scenes.
+pub fn view_cloud(
+    objects: &[EvalObject],
+    poses: &[RigidPose],
+    table_cam: &[[f32; 3]],
+) -> Result<Vec<[f32; 3]>> {
+    use super::{force_closure::first_crossing, protocol, Vec3};
+    let shapes = objects
+        .iter()
+        .map(|o| o.mesh.to_trimesh())
+        .collect::<Result<Vec<_>>>()?;
+    let visible = |p: Vec3| {
+        let dist = p.norm();
+        let dir = p / dist;
+        shapes.iter().zip(poses).all(|(sh, pose)| {
+            let inv = pose.inverse();
+            let o = inv.apply(&Vec3::zeros());
+            first_crossing(sh, &o, &(inv.rotation * dir), dist - 1e-3).is_none()
+        })
+    };
+    let mut cloud = Vec::new();
+    for (o, pose) in objects.iter().zip(poses) {
+        for q in protocol::sample_surface(&o.mesh, 2.5e5, 3) {
+            let p = pose.apply(&Vec3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+            if visible(p) {
+                cloud.push([p.x as f32, p.y as f32, p.z as f32]);
+            }
+        }
+    }
+    // create_table_points order: z fastest (6 layers, the last is the top face), then x, then y.
+    let top: Vec<Vec3> = table_cam
+        .iter()
+        .skip(5)
+        .step_by(6)
+        .map(|p| Vec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    if top.len() > 125 {
+        let (ex, ey) = (top[1] - top[0], top[125] - top[0]);
+        for base in &top {
+            for i in 0..4 {
+                for j in 0..4 {
+                    let p = base + ex * (i as f64 / 4.0) + ey * (j as f64 / 4.0);
+                    if p.x.abs() < 0.25 && p.y.abs() < 0.25 && p.z > 0.0 && visible(p) {
+                        cloud.push([p.x as f32, p.y as f32, p.z as f32]);
+                    }
+                }
+            }
+        }
+    }
+    Ok(cloud)
+}
+
+/// A depth image of a cloud (nearest point per pixel, 2×2 splats) for pictures of scenes that
+/// have no sensor image.
+pub fn splat_depth(cloud: &[[f32; 3]], width: u32, height: u32, k: [f32; 4]) -> OwnedDepth {
+    let mut d = vec![0u16; (width * height) as usize];
+    for p in cloud {
+        if p[2] <= 0.0 {
+            continue;
+        }
+        let (u, v) = (k[0] * p[0] / p[2] + k[2], k[1] * p[1] / p[2] + k[3]);
+        let mm = (p[2] * 1000.0).round().clamp(1.0, 65535.0) as u16;
+        for (du, dv) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
+            let (x, y) = ((u + du).floor(), (v + dv).floor());
+            if x >= 0.0 && y >= 0.0 && x < width as f32 && y < height as f32 {
+                let i = y as usize * width as usize + x as usize;
+                if d[i] == 0 || mm < d[i] {
+                    d[i] = mm;
+                }
+            }
+        }
+    }
+    OwnedDepth {
+        width,
+        height,
+        depth_mm: d,
+        k,
+    }
 }
 
 /// The fixture's `table_points` buffer holds a transposed view's memory: labelled [N, 3] but laid
