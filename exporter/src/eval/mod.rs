@@ -31,13 +31,25 @@
 //! - **Contacts found once**, not once per μ: the two-contact Nguyen test is monotone in μ, so the
 //!   smallest passing μ is the same as dex-net's descending ladder (§2.3 step 6).
 //! - **No out-of-grid SDF fallback** (dex-net's random-surface-voxel distance outside the grid).
+//! - **No linear-SDF artefact.** dex-net rejects a contact when the quadratic it fits through three
+//!   SDF samples is degenerate (`|w₀| < 1e-10`); along a jaw line that runs through grid nodes
+//!   across a flat face the SDF is exactly linear, so a perfectly antipodal grasp finds no contact
+//!   and scores −1. The mesh contact scores it 0.2.
+//!
+//! Measured on `fixtures/graspnet_eval_mini` (6 frames, 120 evaluated grasps; test
+//! `evaluator::golden_verdicts_and_precision`): kept grasps and collision-or-empty flags 120/120
+//! identical; force-closure scores 114/120 identical, of the rest 3 are one μ step apart (friction
+//! angles 41.6°–47.1°, next to the 38.7°/45°/50.2° thresholds, where face and plane-fit normals
+//! disagree) and 3 are the linear-SDF artefact (our 0.2, graspnetAPI −1). Those three move their
+//! frames' AP by up to 7 points; with dex-net's verdict on them the AP of every frame agrees within
+//! 0.5 points.
 //!
 //! Why comparable: every grasp that collides, is empty, or is judged far from antipodal is decided by
 //! geometry that both share; the contact differences move a grasp's friction angle by a few degrees,
-//! which only matters for grasps near a μ threshold, and shifts whole-grasp verdicts only at
-//! grazing contacts. On the golden fixture ≥ 90% of the force-closure scores match exactly and the
-//! precision tables agree within a few points (see the test output). The friction ladder, gripper
-//! and protocol are unchanged, so AP on our synthetic scenes means what it means on GraspNet.
+//! which only matters for grasps near a μ threshold, and otherwise remove a dex-net artefact that
+//! penalises exactly the grasps a parallel-jaw gripper holds best. The friction ladder, gripper and
+//! protocol are unchanged, so AP on our synthetic scenes means what it means on GraspNet, slightly
+//! more generous where dex-net's SDF search fails.
 //!
 //! Also deliberate: an empty prediction (or nothing left after NMS) gives an all-zero frame instead
 //! of graspnetAPI's IndexError (HGGD's fix, spec §2.6), and ties in score are ordered stably (numpy's
