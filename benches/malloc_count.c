@@ -1,10 +1,10 @@
 /* Counts heap allocations of a process (LD_PRELOAD), for checking that `runtime serve` allocates
- * nothing per frame. Prints "malloc_count: N" to stderr at exit, and on SIGUSR2.
+ * nothing per frame. Prints "malloc_count: N" to stderr at exit (a signal handler would not do:
+ * iceoryx2 installs its own for every catchable signal).
  *   gcc -O2 -shared -fPIC -o /tmp/malloc_count.so benches/malloc_count.c
  *   LD_PRELOAD=/tmp/malloc_count.so runtime serve ... --max-frames 100
  */
 #define _GNU_SOURCE
-#include <signal.h>
 #include <stdatomic.h>
 #include <stddef.h>
 #include <unistd.h>
@@ -39,6 +39,4 @@ static void report(void) {
     buf[k++] = '\n';
     (void)!write(2, buf, (size_t)k);
 }
-static void on_usr2(int sig) { (void)sig; report(); }
-__attribute__((constructor)) static void init(void) { signal(SIGUSR2, on_usr2); }
 __attribute__((destructor)) static void fini(void) { report(); }

@@ -780,7 +780,9 @@ mod ipc {
                 let _ = c.kill();
                 let _ = c.wait();
             }
-            let _ = std::fs::remove_dir_all(&self.dir);
+            if std::env::var("ECONGRASP_IPC_KEEP").is_err() {
+                let _ = std::fs::remove_dir_all(&self.dir); // kept for debugging and benchmarks
+            }
             // iceoryx2's files: shared memory, and node/service records under /tmp/iceoryx2
             // (a node's folder there holds only its own files: removed when left empty).
             fn sweep(dir: &std::path::Path, prefix: &str, depth: usize) {
@@ -957,15 +959,16 @@ mod ipc {
     fn latency() {
         let var = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
         let (frames, rate) = (var("ECONGRASP_IPC_FRAMES", "3000"), var("ECONGRASP_IPC_RATE", "200"));
-        let n: usize = frames.parse().unwrap();
         let mut t = Setup::sized("lat", 1024, 64, 1500);
         let serve = t.serve();
         let c = t.controller(&["--frames", &frames, "--give-up", "20", "--timeout", "5"], "controller.log");
         std::thread::sleep(Duration::from_millis(300));
-        let extra = (n + n / 5 + 100).to_string();
-        t.publish(&rate, &extra);
+        // The camera runs until the controller has its frames (serve may be slower than `rate`:
+        // then it skips frames and end-to-end includes the wait for the frame in progress).
+        let camera = t.publish(&rate, "100000000");
         let (code, out) = t.finish(c, Duration::from_secs(600));
-        assert_eq!(code, Some(0), "{}\n{}", t.log("controller.log"), t.log("serve.log"));
+        t.children[camera].kill().unwrap();
+        assert_eq!(code, Some(0), "{}\n{}\n{}", t.log("controller.log"), t.log("serve.log"), t.log("publish.log"));
         t.terminate(serve);
         let _ = t.finish(serve, Duration::from_secs(5));
         println!("latency: {}", out.trim());
