@@ -6,7 +6,7 @@
 //! `threads`). Filter as usual, e.g. `cargo bench --bench kernels -- gemm_int8`.
 //!
 //! `ECONGRASP_BENCH_CLOCK=cpu` times the benchmark thread's own CPU time (Linux
-//! `/proc/thread-self/schedstat`) instead of wall time, which keeps single-threaded figures
+//! `CLOCK_THREAD_CPUTIME_ID`) instead of wall time, which keeps single-threaded figures
 //! meaningful on a machine shared with other jobs; the multi-threaded ids are skipped then.
 
 use criterion::{
@@ -42,12 +42,26 @@ fn quantize(w: &[f32], cout: usize) -> (Vec<i8>, Vec<f32>) {
     (q, s)
 }
 
-/// Nanoseconds this thread has run on a CPU.
+/// Nanoseconds this thread has run on a CPU (`CLOCK_THREAD_CPUTIME_ID`; `/proc` schedstat only
+/// advances at scheduler ticks, too coarse for millisecond iterations).
 fn thread_cpu_ns() -> u64 {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
-        .expect("/proc/thread-self/schedstat (ECONGRASP_BENCH_CLOCK=cpu needs Linux)")
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, tp: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3; // Linux
+    let mut t = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: plain libc call writing into `t`.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    assert_eq!(
+        rc, 0,
+        "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed (ECONGRASP_BENCH_CLOCK=cpu needs Linux)"
+    );
+    t.sec as u64 * 1_000_000_000 + t.nsec as u64
 }
 
 fn cpu_clock() -> bool {
@@ -90,8 +104,13 @@ const DENSE: &[(usize, usize, usize)] = &[(20000, 288, 64), (1024, 515, 256), (1
 fn bench_dense(c: &mut Criterion) {
     kernels::set_threads(1);
     eprintln!(
-        "kernel path: {} (default), threads for matmul(): 1",
-        kernels::active_path()
+        "kernel path: {} (default); clock: {}",
+        kernels::active_path(),
+        if cpu_clock() {
+            "thread CPU time"
+        } else {
+            "wall"
+        }
     );
     let pool = ThreadPool::new(2);
     for int8 in [false, true] {

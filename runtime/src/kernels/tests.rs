@@ -422,3 +422,63 @@ fn kernels_path_names_and_override_parse() {
     assert_eq!(m.flops(2), 48);
     assert_eq!(m.scratch_len(100), 0);
 }
+
+/// int8 against f32 on a backbone-like layer: prints the relative RMS error against the f32
+/// weights (weight + activation quantisation) and against the dequantised weights (activation
+/// quantisation only). Run with `--nocapture` to see the figures.
+#[test]
+fn kernels_int8_error_vs_f32_report() {
+    let mut rng = Rng(2024);
+    for &(rows, cin, cout, relu) in &[
+        (2000usize, 288usize, 64usize, true),
+        (1000, 27, 32, false),
+        (500, 515, 256, true),
+    ] {
+        let mut x = rng.vec(rows * cin);
+        if relu {
+            x.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+        let w: Vec<f32> = (0..cin * cout)
+            .map(|_| rng.next() + rng.next() + rng.next())
+            .collect();
+        let mut s = vec![0f32; cout];
+        for (i, v) in w.iter().enumerate() {
+            s[i % cout] = s[i % cout].max(v.abs() / 127.0);
+        }
+        let q: Vec<i8> = w
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v / s[i % cout]).round() as i8)
+            .collect();
+        let wd: Vec<f32> = q
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v as f32 * s[i % cout])
+            .collect();
+        let p = Path::best();
+        let (mut yf, mut yd, mut yq) = (
+            vec![0f32; rows * cout],
+            vec![0f32; rows * cout],
+            vec![0f32; rows * cout],
+        );
+        PackedMatrix::from_f32_on(p, cin, cout, &w).matmul_with(None, &x, rows, &mut yf, false);
+        PackedMatrix::from_f32_on(p, cin, cout, &wd).matmul_with(None, &x, rows, &mut yd, false);
+        PackedMatrix::from_i8_on(p, cin, cout, &q, &s).matmul_with(None, &x, rows, &mut yq, false);
+        let rms = |a: &[f32], b: &[f32]| {
+            let e: f64 = a.iter().zip(b).map(|(u, v)| ((u - v) as f64).powi(2)).sum();
+            let n: f64 = b.iter().map(|v| (*v as f64).powi(2)).sum();
+            (e / n).sqrt()
+        };
+        let (total, act) = (rms(&yq, &yf), rms(&yq, &yd));
+        eprintln!(
+            "int8 vs f32 {rows}x{cin}x{cout}{}: relative RMS error {:.2e} (vs dequantised weights {:.2e})",
+            if relu { " (ReLU inputs)" } else { "" },
+            total,
+            act
+        );
+        assert!(
+            total < 0.02 && act < 0.02,
+            "int8 error too large: {total} / {act}"
+        );
+    }
+}
