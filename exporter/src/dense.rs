@@ -942,7 +942,7 @@ mod tests {
                     mu_of_class(r as usize + 1)
                 };
                 widths[i] = rng.next_f32() * 0.11;
-                coll[i] = rng.next_u64() % p_coll != 0;
+                coll[i] = !rng.next_u64().is_multiple_of(p_coll);
             }
             let labels = DenseLabels {
                 points: vec![[0.0; 3]],
