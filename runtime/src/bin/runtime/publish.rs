@@ -140,6 +140,9 @@ pub fn run(a: Args) -> Result<()> {
             let deadline = Instant::now() + Duration::from_secs_f64(a.wait_subscriber);
             while service.dynamic_config().number_of_subscribers() == 0 && Instant::now() < deadline
             {
+                if ipc::termination_requested(&node) {
+                    return Ok(());
+                }
                 std::thread::sleep(Duration::from_millis(10));
             }
             let start = Instant::now();

@@ -4,11 +4,12 @@
 //! as skipped). Woken by events, never busy-waiting. Every buffer is allocated at start-up: the
 //! engine's, the depth-to-points buffer, and the shared-memory samples themselves.
 //!
-//! Per frame the loop allocates nothing: waiting, receiving, validating (a refused frame is
-//! described by [`Refusal`], not a `String`), detecting and publishing in place all use memory
-//! that exists already (measured with an `LD_PRELOAD` malloc counter, see benches/README.md).
-//! The only allocations after start-up are iceoryx2's own, in the once-a-second dead-node
-//! cleanup (it lists the node directory), and the log line of a refused frame (stderr locking).
+//! Our code in the loop allocates nothing per frame: waiting, receiving, validating (a refused
+//! frame is described by [`Refusal`], not a `String`), detecting into the engine's arena and
+//! writing grasps in place in the loaned sample. iceoryx2 0.10 does allocate inside its calls:
+//! counted with an `LD_PRELOAD` malloc counter, about 50 per served frame (`loan_uninit` boxes
+//! an `Rc` per sample; path strings are formatted) and about 1,000 per second when idle (the
+//! 100 ms wake-ups and the once-a-second dead-node cleanup); see benches/README.md.
 //!
 //! A camera or controller that crashes leaves its ports in the services; the cleanup frees them,
 //! so a restarted one reconnects (the services themselves live as long as any node uses them).
