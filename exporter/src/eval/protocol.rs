@@ -25,22 +25,53 @@ pub fn nms(grasps: &[Grasp]) -> Vec<Grasp> {
 }
 
 /// Each grasp goes to the object owning the model point nearest to its translation (camera frame;
-/// brute-force argmin with the first minimum winning, no distance threshold, like numpy's).
+/// no distance threshold). Exact argmin like numpy's (the first of equal minima in concatenated
+/// model order wins), with objects visited nearest-box-first and skipped when their bounding box is
+/// farther than the best point found.
 pub fn assign(grasps: &[Grasp], models_cam: &[Vec<Vec3>]) -> Vec<usize> {
+    let boxes: Vec<(Vec3, Vec3, usize)> = {
+        let mut start = 0;
+        models_cam
+            .iter()
+            .map(|m| {
+                let mut lo = Vec3::repeat(f64::INFINITY);
+                let mut hi = Vec3::repeat(f64::NEG_INFINITY);
+                for p in m {
+                    lo = lo.inf(p);
+                    hi = hi.sup(p);
+                }
+                let b = (lo, hi, start);
+                start += m.len();
+                b
+            })
+            .collect()
+    };
+    let mut order: Vec<(f64, usize)> = Vec::with_capacity(models_cam.len());
     grasps
         .iter()
         .map(|g| {
             let t = Vec3::from(g.translation.map(|v| v as f64));
-            let mut best = (f64::INFINITY, 0usize);
-            for (i, model) in models_cam.iter().enumerate() {
-                for p in model {
+            order.clear();
+            for (i, (lo, hi, _)) in boxes.iter().enumerate() {
+                let d = (lo - t).sup(&(t - hi)).sup(&Vec3::zeros());
+                order.push((d.norm_squared(), i));
+            }
+            order.sort_by(|a, b| a.0.total_cmp(&b.0));
+            // (squared distance, global point index, object)
+            let mut best = (f64::INFINITY, usize::MAX, 0usize);
+            for &(bound, i) in &order {
+                if bound > best.0 {
+                    break;
+                }
+                for (j, p) in models_cam[i].iter().enumerate() {
                     let d = (p - t).norm_squared();
-                    if d < best.0 {
-                        best = (d, i);
+                    let k = boxes[i].2 + j;
+                    if d < best.0 || (d == best.0 && k < best.1) {
+                        best = (d, k, i);
                     }
                 }
             }
-            best.1
+            best.2
         })
         .collect()
 }
