@@ -38,7 +38,7 @@ pub fn gemm_f32(
 
 use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
 
-/// Portable f32 micro-kernel: a 2×16 register tile in plain arrays, which the compiler keeps in
+/// Portable f32 micro-kernel: a 4×8 register tile in plain arrays, which the compiler keeps in
 /// vector registers (SSE2 on x86-64, NEON on aarch64).
 pub(crate) struct PortableF32;
 
@@ -75,10 +75,10 @@ unsafe fn f32_tile<const MR: usize>(
 }
 
 impl F32Kernel for PortableF32 {
-    // 2×16 measured fastest of 4×8, 4×16, 6×8, 3×16, 2×16 with SSE2 codegen.
-    const MR: usize = 2;
-    const NR: usize = 16;
-    const VW: usize = 16;
+    // 4×8 measured faster in the library than 2×16 (9.8 vs 7.6 GFLOP/s on 20000×288×64).
+    const MR: usize = 4;
+    const NR: usize = 8;
+    const VW: usize = 8;
     unsafe fn tile(
         mr: usize,
         kc: usize,
@@ -90,6 +90,8 @@ impl F32Kernel for PortableF32 {
         accumulate: bool,
     ) {
         match mr {
+            4 => f32_tile::<4>(kc, a, b, c, nvalid, accumulate),
+            3 => f32_tile::<3>(kc, a, b, c, nvalid, accumulate),
             2 => f32_tile::<2>(kc, a, b, c, nvalid, accumulate),
             _ => f32_tile::<1>(kc, a, b, c, nvalid, accumulate),
         }
