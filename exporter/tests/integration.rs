@@ -1042,7 +1042,7 @@ mod evaluator {
                     width: 0.02 + 0.08 * rnd(),
                     height: 0.02,
                     depth: 0.01 * (1 + (j % 4)) as f32,
-                    rotation: rotation_from_approach(a, rnd() * 3.14),
+                    rotation: rotation_from_approach(a, rnd() * std::f32::consts::PI),
                     translation: [
                         c.x as f32 + 0.1 * (rnd() - 0.5),
                         c.y as f32 + 0.1 * (rnd() - 0.5),

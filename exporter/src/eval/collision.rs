@@ -92,7 +92,7 @@ mod tests {
         assert_eq!(check(&g, &inner[..9]), (false, true));
         assert_eq!(check(&g, &pts(&[[0.0, 0.025, 0.0]])), (true, false));
         assert_eq!(check(&g, &pts(&[[-0.025, 0.0, 0.0]])), (true, false));
-        assert_eq!(check(&g, &pts(&[[-0.035, 0.0, 0.0]])).0, false);
-        assert_eq!(check(&g, &pts(&[[0.0, 0.025, 0.011]])).0, false);
+        assert!(!check(&g, &pts(&[[-0.035, 0.0, 0.0]])).0);
+        assert!(!check(&g, &pts(&[[0.0, 0.025, 0.011]])).0);
     }
 }

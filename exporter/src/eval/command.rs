@@ -417,8 +417,8 @@ pub fn run(a: Args) -> Result<()> {
         let n: usize = acc.iter().map(|e| e.1).sum();
         let mut sum = [0.0; NUM_MU];
         for e in &acc {
-            for m in 0..NUM_MU {
-                sum[m] += e.2[m];
+            for (s, v) in sum.iter_mut().zip(&e.2) {
+                *s += v;
             }
         }
         let fails = acc.iter().map(|e| e.3).sum();
