@@ -975,3 +975,140 @@ mod ipc {
         println!("serve: {}", t.log("serve.log").lines().last().unwrap_or(""));
     }
 }
+
+/// `runtime bench` end to end on a small model written here: JSON fields, zero allocations per
+/// frame after warm-up, finite numbers; and the `--compare-int8` report.
+mod bench {
+    use econgrasp_runtime::model_format::{self, ArchConfig, Quantization};
+    use std::path::PathBuf;
+    use std::process::Command;
+
+    /// A small edge-architecture model file (few points and seeds: fast in the dev profile).
+    fn small_model_file(quant: Quantization, test: &str) -> PathBuf {
+        let arch = ArchConfig {
+            num_points: 3000,
+            num_seeds: 64,
+            ..ArchConfig::edge()
+        };
+        let header = model_format::new_header("edge", &arch, quant);
+        let (bytes, _) = model_format::model_bytes(&header, &mut model_format::test_weights).unwrap();
+        let dir = std::env::temp_dir().join(format!("econgrasp-bench-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // One file per test: the tests run in parallel.
+        let path = dir.join(format!("{test}-{}.safetensors", quant.as_str()));
+        std::fs::write(&path, bytes).unwrap();
+        path
+    }
+
+    fn bench_json(args: &[&str]) -> serde_json::Value {
+        let out = Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .arg("bench")
+            .args(args)
+            .arg("--json")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "bench {args:?} failed: {}{stdout}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"))
+    }
+
+    fn finite(v: &serde_json::Value, key: &str) -> f64 {
+        let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {v}"));
+        assert!(x.is_finite(), "{key} = {x}");
+        x
+    }
+
+    #[test]
+    fn bench_reports_stages_without_allocating() {
+        for quant in [Quantization::F32, Quantization::Int8PerChannel] {
+            let model = small_model_file(quant, "stages");
+            let v = bench_json(&[
+                "--model",
+                model.to_str().unwrap(),
+                "--frames",
+                "4",
+                "--warmup",
+                "2",
+                "--all-seeds",
+                "--nms",
+                "--collision",
+                "--threads",
+                "2",
+            ]);
+            assert_eq!(v["allocations_per_frame"].as_f64(), Some(0.0), "{v}");
+            assert_eq!(v["allocations_total"].as_u64(), Some(0));
+            assert_eq!(v["quantization"], quant.as_str());
+            assert_eq!(v["stats"]["seeds"].as_u64(), Some(64), "--all-seeds keeps all M");
+            assert_eq!(v["threads"].as_u64(), Some(2));
+            assert!(v["kernel_path"].as_str().is_some_and(|s| !s.is_empty()));
+            assert!(v["cpu"].as_str().is_some());
+            let stages = v["stages"].as_array().unwrap();
+            let names: Vec<&str> = stages.iter().map(|s| s["name"].as_str().unwrap()).collect();
+            for want in [
+                "crop+sample",
+                "voxelize",
+                "backbone/kernel maps",
+                "backbone/enc s16",
+                "heads/attn16",
+                "decode",
+                "collision",
+                "nms",
+                "total",
+            ] {
+                assert!(names.contains(&want), "{want} not in {names:?}");
+            }
+            for s in stages {
+                for k in ["p50_ms", "p90_ms", "p99_ms"] {
+                    assert!(finite(s, k) >= 0.0, "{s}");
+                }
+                assert!(s["p50_ms"].as_f64() <= s["p99_ms"].as_f64());
+            }
+            let total = &v["total_ms"];
+            assert!(finite(total, "p50") > 0.0);
+            assert!(finite(&v, "p99_over_p50") >= 1.0);
+            assert!(finite(&v, "gflop_per_frame") > 0.0);
+            assert!(finite(&v, "gflops_achieved") > 0.0);
+            assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);
+            let mb = v["model_bytes"].as_u64().unwrap();
+            assert_eq!(mb, std::fs::metadata(&model).unwrap().len());
+            assert_eq!(v["rss_limit_bytes"].as_u64(), Some(2 * mb + 64 * 1024 * 1024));
+            assert!(v["rss_within_limit"].is_boolean());
+            println!(
+                "{}: total p50 {:.2} ms, {:.3} GFLOP, kernels {}",
+                quant.as_str(),
+                total["p50"],
+                v["gflop_per_frame"],
+                v["kernel_path"]
+            );
+        }
+    }
+
+    #[test]
+    fn bench_compares_int8_with_f32() {
+        let model = small_model_file(Quantization::F32, "int8");
+        let v = bench_json(&["--model", model.to_str().unwrap(), "--compare-int8"]);
+        let r = &v["report"];
+        let layers = r["layers"].as_array().unwrap();
+        let names: Vec<&str> = layers.iter().map(|l| l["layer"].as_str().unwrap()).collect();
+        for want in ["backbone.stem", "backbone.final", "view.score", "grasp_head.score"] {
+            assert!(names.contains(&want), "{want} not in {names:?}");
+        }
+        for l in layers {
+            let rel = finite(l, "rel_max_abs");
+            assert!((0.0..1.0).contains(&rel), "{l}");
+        }
+        // The stem sees only the weight rounding (0.4 % per weight, summed over neighbours).
+        assert!(layers[0]["rel_max_abs"].as_f64().unwrap() < 0.05, "{}", layers[0]);
+        let g = &r["grasps"];
+        assert_eq!(g["seeds"].as_u64(), Some(64));
+        for k in ["same_view", "same_angle", "same_depth", "same_all", "top50_overlap"] {
+            assert!((0.0..=1.0).contains(&finite(g, k)), "{k}: {g}");
+        }
+        assert!(finite(g, "score_max_abs") >= 0.0 && finite(g, "width_max_abs") >= 0.0);
+        assert!(!r["weight_errors"].as_array().unwrap().is_empty());
+    }
+}
