@@ -652,6 +652,153 @@ mod heads_golden {
     }
 }
 
+/// The engine end to end on random weights: shapes, orthonormal rotations, bad input, and the
+/// allocation-free `detect` proven with a counting allocator.
+mod engine {
+    use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
+    use econgrasp_runtime::model_format::{self, ArchConfig, Model, Quantization};
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// Counts every allocation of the process, worker threads included. The probe below runs in
+    /// a child process of this test binary with only itself selected, so the count is its own.
+    struct Counting;
+    static ALLOCS: AtomicU64 = AtomicU64::new(0);
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            unsafe { System.alloc(l) }
+        }
+        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+            unsafe { System.dealloc(p, l) }
+        }
+        unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            unsafe { System.realloc(p, l, n) }
+        }
+    }
+    #[global_allocator]
+    static GLOBAL: Counting = Counting;
+
+    fn allocs() -> u64 {
+        ALLOCS.load(Ordering::SeqCst)
+    }
+
+    /// A small model of the edge architecture with fewer points and seeds (fast in tests).
+    pub fn small_model(quant: Quantization) -> Model {
+        let arch = ArchConfig { num_points: 3000, num_seeds: 128, ..ArchConfig::edge() };
+        let header = model_format::new_header("edge", &arch, quant);
+        let (bytes, _) = model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
+        Model::from_bytes(&bytes).unwrap()
+    }
+
+    /// A tabletop-like cloud: a plane and a box, `n` points, jittered by `seed`.
+    pub fn scene(n: usize, seed: u64) -> Vec<[f32; 3]> {
+        let mut s = seed.wrapping_mul(0x9E3779B97F4A7C15) | 1;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f32 / (1u64 << 53) as f32
+        };
+        (0..n)
+            .map(|i| {
+                let (u, v) = (rnd() - 0.5, rnd() - 0.5);
+                if i % 3 == 0 {
+                    [0.03 * u, 0.03 * v, 0.55]
+                } else {
+                    [0.3 * u, 0.3 * v, 0.6 + 0.002 * rnd()]
+                }
+            })
+            .collect()
+    }
+
+    fn orthonormal(r: &[f32; 9]) -> bool {
+        (0..3).all(|a| (0..3).all(|b| {
+            let d: f32 = (0..3).map(|k| r[k * 3 + a] * r[k * 3 + b]).sum();
+            (d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-4
+        }))
+    }
+
+    #[test]
+    fn detects_finite_grasps_best_first() {
+        let model = small_model(Quantization::F32);
+        let opts = DetectOptions { all_seeds: true, ..Default::default() };
+        let mut engine = Engine::new(&model, Capacities { max_input_points: 50_000 }, opts).unwrap();
+        let grasps = engine.detect(&scene(8000, 1)).unwrap().to_vec();
+        assert_eq!(grasps.len(), 128, "one grasp per seed");
+        for w in grasps.windows(2) {
+            assert!(w[0].score >= w[1].score);
+        }
+        for g in &grasps {
+            assert!(g.as_array().iter().all(|v| v.is_finite()));
+            assert!(orthonormal(&g.rotation));
+            assert!((0.0..=0.1).contains(&g.width));
+        }
+        // Same input, same output.
+        assert_eq!(engine.detect(&scene(8000, 1)).unwrap(), &grasps[..]);
+        // Top-K and NMS shrink the list.
+        engine.set_options(DetectOptions { top_k: 10, nms: true, ..opts });
+        let few = engine.detect(&scene(8000, 1)).unwrap();
+        assert!(few.len() <= 10 && !few.is_empty());
+    }
+
+    #[test]
+    fn bad_clouds_give_errors_or_nothing() {
+        let model = small_model(Quantization::F32);
+        let mut engine = Engine::new(&model, Capacities { max_input_points: 10_000 }, DetectOptions::default()).unwrap();
+        assert!(engine.detect(&[]).unwrap().is_empty());
+        let mut c = scene(500, 2);
+        c[7][1] = f32::NAN;
+        assert!(engine.detect(&c).is_err());
+        // Larger than capacity: subsampled, not reallocated.
+        assert!(engine.detect(&scene(40_000, 3)).is_ok());
+        // A single point.
+        assert!(engine.detect(&[[0.0, 0.0, 0.5]]).is_ok());
+    }
+
+    /// Runs `allocation_probe` alone in a child process and checks its verdict.
+    #[test]
+    fn detect_performs_no_heap_allocation() {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "engine::allocation_probe", "--test-threads=1", "--nocapture"])
+            .env("ECONGRASP_ALLOC_PROBE", "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{text}");
+        assert!(text.contains("allocation probe: 0 allocations"), "{text}");
+    }
+
+    #[test]
+    fn allocation_probe() {
+        if std::env::var("ECONGRASP_ALLOC_PROBE").is_err() {
+            return; // only meaningful alone in its own process (see above)
+        }
+        let mut total = 0;
+        for quant in [Quantization::F32, Quantization::Int8PerChannel] {
+            let model = small_model(quant);
+            let opts = DetectOptions { all_seeds: true, nms: true, collision: true, top_k: 50, ..Default::default() };
+            let mut engine = Engine::new(&model, Capacities { max_input_points: 20_000 }, opts).unwrap();
+            let clouds: Vec<Vec<[f32; 3]>> = (0..8).map(|i| scene(500 + 2500 * i, i as u64)).collect();
+            assert!(allocs() > 0, "the counter sees the engine's own set-up");
+            // Warm-up over every size once.
+            for c in &clouds {
+                engine.detect(c).unwrap();
+            }
+            let before = allocs();
+            for f in 0..100 {
+                engine.detect(&clouds[f % clouds.len()]).unwrap();
+                assert!(engine.stats().seeds > 0);
+            }
+            let n = allocs() - before;
+            println!("{quant:?}: {n} allocations in 100 frames");
+            total += n;
+        }
+        println!("allocation probe: {total} allocations");
+    }
+}
+
 /// `runtime serve`, `runtime publish` and `controller` as separate processes over iceoryx2
 /// (issue 5). Each test has its own IPC prefix and service name, kills its children and removes
 /// its shared-memory files when it ends, and bounds every wait.

@@ -52,6 +52,9 @@ pub struct Args {
     /// Apply the model-free collision filter against the input cloud.
     #[arg(long)]
     collision: bool,
+    /// Sample seeds from every point, ignoring the graspness mask (for untrained models).
+    #[arg(long)]
+    all_seeds: bool,
     /// Stop after this many frames (default: serve until SIGINT/SIGTERM).
     #[arg(long)]
     max_frames: Option<u64>,
@@ -74,7 +77,7 @@ pub fn run(a: Args) -> Result<()> {
         nms: a.nms,
         collision: a.collision,
         workspace: a.workspace,
-        all_seeds: false,
+        all_seeds: a.all_seeds,
     };
     let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
     let mut depth_points = vec![[0f32; 3]; ipc::MAX_DEPTH_PIXELS];
