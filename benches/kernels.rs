@@ -167,7 +167,10 @@ fn bench_dense(c: &mut Criterion) {
 
 /// A submanifold 3³ kernel map on a voxelised sphere shell (a surface, like a depth frame's
 /// voxels): per offset, the `(in, out)` pairs in output order; the centre offset is the identity.
-fn shell_kernel_map(target: usize) -> (usize, Vec<(Vec<u32>, Vec<u32>)>) {
+/// Per kernel offset, the (input rows, output rows) pairs.
+type PairLists = Vec<(Vec<u32>, Vec<u32>)>;
+
+fn shell_kernel_map(target: usize) -> (usize, PairLists) {
     let r = 1.01 * (target as f32 / (4.0 * std::f32::consts::PI)).sqrt();
     let ri = r.ceil() as i32 + 1;
     let mut vox = Vec::new();

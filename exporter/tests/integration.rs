@@ -10,9 +10,10 @@ mod evaluator {
     use std::path::PathBuf;
 
     fn shared() -> Option<PathBuf> {
-        let p = PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
-            concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
-        }));
+        let p =
+            PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
+                concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
+            }));
         let d = p.join("fixtures/graspnet_eval_mini");
         if d.exists() {
             Some(d)
@@ -152,7 +153,11 @@ mod evaluator {
                              (mesh contacts α = {alpha:.2}°): {}",
                             v.fc_score,
                             want[k],
-                            if one_step { "one μ step" } else { "linear-SDF artefact" }
+                            if one_step {
+                                "one μ step"
+                            } else {
+                                "linear-SDF artefact"
+                            }
                         );
                         assert!(one_step || is_artefact, "unexplained disagreement");
                         step.set(step.get() + one_step as usize);
@@ -194,8 +199,15 @@ mod evaluator {
             worst_raw.get() * 100.0,
             worst_adj.get() * 100.0
         );
-        assert!(s * 10 >= t * 9, "force-closure scores agree on only {s}/{t}");
-        assert!(worst_adj.get() <= 0.03, "AP differs by {} points", worst_adj.get() * 100.0);
+        assert!(
+            s * 10 >= t * 9,
+            "force-closure scores agree on only {s}/{t}"
+        );
+        assert!(
+            worst_adj.get() <= 0.03,
+            "AP differs by {} points",
+            worst_adj.get() * 100.0
+        );
     }
 
     #[test]
@@ -217,7 +229,10 @@ mod evaluator {
                         .sqrt()
                     })
                     .fold(f64::MAX, f64::min);
-                assert!(best < 1e-6, "{n}: model point {w:?} not reproduced ({best})");
+                assert!(
+                    best < 1e-6,
+                    "{n}: model point {w:?} not reproduced ({best})"
+                );
             }
         }
     }
@@ -266,7 +281,6 @@ mod evaluator {
         assert!(ok > 0, "no successful baseline grasp");
     }
 
-
     /// Evaluation time of one frame (inference excluded) on a 10-object scene with 1,024
     /// predictions and GraspNet's 93,750 table points; prints the time per frame (target ≤ 50 ms in --release).
     #[test]
@@ -285,7 +299,10 @@ mod evaluator {
             .step_by(6)
             .map(|p| Vec3::from(p.map(|v| v as f64)))
             .collect();
-        let (ex, ey) = ((top[1] - top[0]).normalize(), (top[125] - top[0]).normalize());
+        let (ex, ey) = (
+            (top[1] - top[0]).normalize(),
+            (top[125] - top[0]).normalize(),
+        );
         let mut objects: Vec<EvalObject> = Vec::new();
         let mut poses = Vec::new();
         for i in 0..10 {
@@ -299,7 +316,9 @@ mod evaluator {
         let ev = Evaluator::new(&objects).unwrap();
         let mut state = 12345u64;
         let mut rnd = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 40) as f32 / (1u64 << 24) as f32
         };
         let grasps: Vec<Grasp> = (0..1024)
@@ -335,7 +354,7 @@ mod evaluator {
         let ms = t0.elapsed().as_secs_f64() * 1e3 / runs as f64;
         println!(
             "eval time per frame: {ms:.2} ms (10 objects, 1024 grasps -> {} after NMS, {} \
-             evaluated, AP {:.2}){}",
+             evaluated, AP {:.2})",
             out.num_after_nms,
             out.ranked.len(),
             out.ap * 100.0,
@@ -343,7 +362,6 @@ mod evaluator {
         // A measurement, not a verdict: speed targets are checked in benchmarks, not tests.
         assert!(ms.is_finite());
     }
-
 
     /// `exporter eval` on the fixture folder (its given grasps as the label row): the command's
     /// AP equals graspnetAPI's up to the documented force-closure differences, and --report
@@ -372,7 +390,6 @@ mod evaluator {
         assert!(md.contains("| label grasps | fixture | 6 |"), "{md}");
         std::fs::remove_dir_all(&out_dir).ok();
     }
-
 }
 
 /// Objects, synthetic scenes and rendered depth (mesh.rs, scene/).
@@ -732,7 +749,14 @@ mod init {
         let c = d.join("c.safetensors");
         let q = d.join("q.safetensors");
         for (p, seed) in [(&a, "5"), (&b, "5"), (&c, "6")] {
-            let (ok, out, err) = init(&["--preset", "edge", "--seed", seed, "--out", p.to_str().unwrap()]);
+            let (ok, out, err) = init(&[
+                "--preset",
+                "edge",
+                "--seed",
+                seed,
+                "--out",
+                p.to_str().unwrap(),
+            ]);
             assert!(ok, "{err}");
             assert!(out.contains("bytes"), "{out}");
         }
@@ -751,14 +775,23 @@ mod init {
         // The stem: kaiming normal, fan_out = 16·125, BN folded with var 1.
         let spec = layer_spec(m.arch(), "backbone.conv0p1s1");
         let (w, bias) = (&m).layer(&spec).unwrap();
-        let Weights::F32(w) = w else { panic!("f32 file") };
+        let Weights::F32(w) = w else {
+            panic!("f32 file")
+        };
         let std = (w.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / w.len() as f64).sqrt();
         let want = (2.0f64 / (16.0 * 125.0)).sqrt() / (1.0f64 + 1e-5).sqrt();
         assert!((std / want - 1.0).abs() < 0.05, "{std} vs {want}");
         assert!(bias.iter().all(|&v| v == 0.0));
 
         let (ok, out, err) = init(&[
-            "--preset", "edge", "--seed", "5", "--int8", "--json", "--out", q.to_str().unwrap(),
+            "--preset",
+            "edge",
+            "--seed",
+            "5",
+            "--int8",
+            "--json",
+            "--out",
+            q.to_str().unwrap(),
         ]);
         assert!(ok, "{err}");
         let j: serde_json::Value = serde_json::from_str(&out).unwrap();
@@ -776,7 +809,9 @@ mod init {
         assert!(fq < 0.3 * fa, "int8 {fq} vs f32 {fa}");
         // The int8 weights dequantise to the f32 file's within half a step.
         let (wq, _) = (&mq).layer(&spec).unwrap();
-        let Weights::I8 { q: qv, scale } = wq else { panic!("int8 file") };
+        let Weights::I8 { q: qv, scale } = wq else {
+            panic!("int8 file")
+        };
         for (i, (&qi, &wf)) in qv.iter().zip(&w).enumerate() {
             let s = scale[i % spec.cout];
             assert!((qi as f32 * s - wf).abs() <= 0.5 * s * 1.001);
@@ -795,9 +830,10 @@ mod graspnet_layout {
     use std::path::{Path, PathBuf};
 
     fn shared() -> Option<PathBuf> {
-        let p = PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
-            concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
-        }));
+        let p =
+            PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
+                concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
+            }));
         if p.exists() {
             Some(p)
         } else {
@@ -833,7 +869,12 @@ mod graspnet_layout {
             ("scores", &got.scores, &want.scores),
             ("widths", &got.widths, &want.widths),
         ];
-        for (p, (g, w)) in got.topview.chunks(NUM_VIEWS).zip(want.topview.chunks(NUM_VIEWS)).enumerate() {
+        for (p, (g, w)) in got
+            .topview
+            .chunks(NUM_VIEWS)
+            .zip(want.topview.chunks(NUM_VIEWS))
+            .enumerate()
+        {
             if let Some(s) = (0..NUM_VIEWS).find(|&s| g[s] != w[s]) {
                 panic!(
                     "scene {scene}: topview of point {p} differs from slot {s}: got {:?}, want {:?}",
@@ -861,7 +902,10 @@ mod graspnet_layout {
             .zip(&want.vgraspness)
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
-        assert!(worst <= 1e-6, "scene {scene}: vgraspness differs by {worst}");
+        assert!(
+            worst <= 1e-6,
+            "scene {scene}: vgraspness differs by {worst}"
+        );
     }
 
     #[test]
@@ -871,14 +915,16 @@ mod graspnet_layout {
         assert_eq!(scenes, vec![0, 1]);
         for s in scenes {
             let (got, ids, total) = graspnet::convert_scene(&root, s, Camera::Kinect).unwrap();
-            let want = economic::read_npz(
-                &root.join(format!("economic_grasp_label_300views/scene_{s:04}_labels.npz")),
-            )
+            let want = economic::read_npz(&root.join(format!(
+                "economic_grasp_label_300views/scene_{s:04}_labels.npz"
+            )))
             .unwrap();
             assert_eq!(
                 ids,
-                graspnet::read_object_id_list(&root.join(format!("scenes/scene_{s:04}/object_id_list.txt")))
-                    .unwrap()
+                graspnet::read_object_id_list(
+                    &root.join(format!("scenes/scene_{s:04}/object_id_list.txt"))
+                )
+                .unwrap()
             );
             assert!(got.num_points() < total, "pruning removed nothing");
             assert_same(s, &got, &want);
@@ -890,8 +936,9 @@ mod graspnet_layout {
     #[test]
     fn graspnet_mini_tie_order_is_torch_topk_not_stable() {
         let Some(root) = mini() else { return };
-        let want = economic::read_npz(&root.join("economic_grasp_label_300views/scene_0000_labels.npz"))
-            .unwrap();
+        let want =
+            economic::read_npz(&root.join("economic_grasp_label_300views/scene_0000_labels.npz"))
+                .unwrap();
         let (mut tied_points, mut stable_differs) = (0, 0);
         for p in 0..want.num_points() {
             let vg = &want.vgraspness[p * NUM_VIEWS..(p + 1) * NUM_VIEWS];
@@ -903,8 +950,10 @@ mod graspnet_layout {
             d.dedup();
             tied_points += (d.len() < NUM_VIEWS) as usize;
             stable_differs += (stable != tv) as usize;
-            let ours: Vec<u16> =
-                economic::stl::topk_all_desc(vg).into_iter().map(|v| v as u16).collect();
+            let ours: Vec<u16> = economic::stl::topk_all_desc(vg)
+                .into_iter()
+                .map(|v| v as u16)
+                .collect();
             assert_eq!(ours, tv, "point {p}");
         }
         println!("scene 0: {tied_points} points with tied views, stable order differs on {stable_differs}");
@@ -924,16 +973,23 @@ mod graspnet_layout {
         })
         .unwrap();
         for s in [0u32, 1] {
-            let want = economic::read_npz(
-                &root.join(format!("economic_grasp_label_300views/scene_{s:04}_labels.npz")),
-            )
+            let want = economic::read_npz(&root.join(format!(
+                "economic_grasp_label_300views/scene_{s:04}_labels.npz"
+            )))
             .unwrap();
             let npz = economic::read_npz(&out.join(format!("scene_{s:04}_labels.npz"))).unwrap();
-            assert_eq!(npz, want.clone(), "npz of scene {s} (bit-exact vgraspness too)");
+            assert_eq!(
+                npz,
+                want.clone(),
+                "npz of scene {s} (bit-exact vgraspness too)"
+            );
             let (st, ids) =
                 economic::read_safetensors(&out.join(format!("scene_{s:04}.safetensors"))).unwrap();
             assert_eq!(st, want);
-            assert_eq!(ids, graspnet::scene_object_order(&root, s, Camera::Kinect).unwrap());
+            assert_eq!(
+                ids,
+                graspnet::scene_object_order(&root, s, Camera::Kinect).unwrap()
+            );
         }
         std::fs::remove_dir_all(&out).ok();
     }
@@ -944,8 +1000,10 @@ mod graspnet_layout {
         let root = shared.join("fixtures/graspnet_mini");
         if root.exists() {
             for (s, ids) in [(0u32, vec![1u32, 6, 18]), (1, vec![52, 1])] {
-                let m = graspnet::read_meta(&root.join(format!("scenes/scene_{s:04}/kinect/meta/0000.mat")))
-                    .unwrap();
+                let m = graspnet::read_meta(
+                    &root.join(format!("scenes/scene_{s:04}/kinect/meta/0000.mat")),
+                )
+                .unwrap();
                 assert_eq!(m.cls_indexes, ids, "scene {s}");
                 assert_eq!(m.poses.len(), ids.len());
                 assert_eq!(m.factor_depth, 1000.0);
@@ -972,8 +1030,14 @@ mod graspnet_layout {
         assert_eq!(m.factor_depth, 1000.0);
         let k = m.intrinsic;
         let close = |a: f64, b: f64| (a - b).abs() < 1e-6;
-        assert!(close(k[0][0], 631.54864502) && close(k[1][1], 631.20751953), "{k:?}");
-        assert!(close(k[0][2], 638.43517329) && close(k[1][2], 366.49904066), "{k:?}");
+        assert!(
+            close(k[0][0], 631.54864502) && close(k[1][1], 631.20751953),
+            "{k:?}"
+        );
+        assert!(
+            close(k[0][2], 638.43517329) && close(k[1][2], 366.49904066),
+            "{k:?}"
+        );
         assert_eq!((k[2][0], k[2][1], k[2][2], k[0][1]), (0.0, 0.0, 1.0, 0.0));
         // Objects sit in front of the camera, 0.3–1.2 m away.
         for p in &m.poses {
@@ -1005,8 +1069,18 @@ mod graspnet_layout {
                 Frame {
                     width: w,
                     height: h,
-                    depth: (0..w * h).map(|i| if i % 7 == 0 { 0 } else { 600 + (i * 13 + k as u32) as u16 }).collect(),
-                    label: (0..w * h).map(|i| [0u8, 4, 42][(i as usize + k) % 3]).collect(),
+                    depth: (0..w * h)
+                        .map(|i| {
+                            if i % 7 == 0 {
+                                0
+                            } else {
+                                600 + (i * 13 + k as u32) as u16
+                            }
+                        })
+                        .collect(),
+                    label: (0..w * h)
+                        .map(|i| [0u8, 4, 42][(i as usize + k) % 3])
+                        .collect(),
                     meta: Meta {
                         cls_indexes: ids.iter().map(|i| i + 1).collect(),
                         poses: (0..2)
@@ -1018,7 +1092,9 @@ mod graspnet_layout {
                         intrinsic: cam_k,
                         factor_depth: 1000.0,
                     },
-                    annotation: (0..2).map(|i| ObjectPose::from_matrix(ids[i], &obj(i))).collect(),
+                    annotation: (0..2)
+                        .map(|i| ObjectPose::from_matrix(ids[i], &obj(i)))
+                        .collect(),
                 }
             })
             .collect();
@@ -1049,7 +1125,11 @@ mod graspnet_layout {
             let mut c = Vec::new();
             for _ in 0..np * GRASPS_PER_POINT {
                 let r = next();
-                l.scores.push(if r % 3 == 0 { -1.0 } else { ((1 + (r >> 8) % 10) as f64 / 10.0) as f32 });
+                l.scores.push(if r % 3 == 0 {
+                    -1.0
+                } else {
+                    ((1 + (r >> 8) % 10) as f64 / 10.0) as f32
+                });
                 l.widths.push(((r >> 20) % 140) as f32 / 1000.0);
                 c.push((r >> 40) % 5 == 0);
             }
@@ -1067,8 +1147,11 @@ mod graspnet_layout {
         for (id, l) in &labels {
             graspnet::write_object_labels(&root, *id, l).unwrap();
         }
-        let refs: Vec<(usize, &[bool])> =
-            labels.iter().zip(&cols).map(|((_, l), c)| (l.num_points(), c.as_slice())).collect();
+        let refs: Vec<(usize, &[bool])> = labels
+            .iter()
+            .zip(&cols)
+            .map(|((_, l), c)| (l.num_points(), c.as_slice()))
+            .collect();
         graspnet::write_scene_collision(&root, scene.scene_id, &refs).unwrap();
 
         let back = graspnet::read_scene(&root, scene.scene_id, scene.camera).unwrap();
@@ -1076,14 +1159,19 @@ mod graspnet_layout {
         for (id, l) in &labels {
             assert_eq!(&graspnet::read_object_labels(&root, *id).unwrap(), l);
         }
-        assert_eq!(graspnet::read_scene_collision(&root, scene.scene_id).unwrap(), cols);
+        assert_eq!(
+            graspnet::read_scene_collision(&root, scene.scene_id).unwrap(),
+            cols
+        );
 
         // Economic labels through the files equal those of the structs in memory.
-        let mem: Vec<(&DenseLabels, &SceneCollisionRef)> =
-            labels.iter().zip(&cols).map(|((_, l), c)| (l, c.as_slice())).collect();
+        let mem: Vec<(&DenseLabels, &SceneCollisionRef)> = labels
+            .iter()
+            .zip(&cols)
+            .map(|((_, l), c)| (l, c.as_slice()))
+            .collect();
         let want = economic::economic_labels(&mem).unwrap();
-        let (got, ids, _) =
-            graspnet::convert_scene(&root, scene.scene_id, scene.camera).unwrap();
+        let (got, ids, _) = graspnet::convert_scene(&root, scene.scene_id, scene.camera).unwrap();
         assert_eq!(ids, scene.object_ids);
         assert_eq!(got, want);
         assert!(want.num_points() > 0);
@@ -1115,9 +1203,27 @@ mod dense_labels {
 
     fn small_set() -> ObjectSet {
         let mut set = ObjectSet::default();
-        set.push(Object::new("box", econgrasp_exporter::mesh::procedural::cuboid(0.05, 0.04, 0.06)).unwrap());
-        set.push(Object::new("cyl", econgrasp_exporter::mesh::procedural::cylinder(0.025, 0.08, 24)).unwrap());
-        set.push(Object::new("box2", econgrasp_exporter::mesh::procedural::cuboid(0.03, 0.06, 0.04)).unwrap());
+        set.push(
+            Object::new(
+                "box",
+                econgrasp_exporter::mesh::procedural::cuboid(0.05, 0.04, 0.06),
+            )
+            .unwrap(),
+        );
+        set.push(
+            Object::new(
+                "cyl",
+                econgrasp_exporter::mesh::procedural::cylinder(0.025, 0.08, 24),
+            )
+            .unwrap(),
+        );
+        set.push(
+            Object::new(
+                "box2",
+                econgrasp_exporter::mesh::procedural::cuboid(0.03, 0.06, 0.04),
+            )
+            .unwrap(),
+        );
         set
     }
 
@@ -1144,14 +1250,28 @@ mod dense_labels {
     fn lazy_economic_labels_equal_brute_force() {
         let set = small_set();
         let labels: Vec<DenseLabels> = set.objects.iter().map(label).collect();
-        let geo: Vec<LabelObject> = set.objects.iter().map(|o| LabelObject::new(&o.mesh).unwrap()).collect();
+        let geo: Vec<LabelObject> = set
+            .objects
+            .iter()
+            .map(|o| LabelObject::new(&o.mesh).unwrap())
+            .collect();
         let poses = crowded(&set);
-        let placed: Vec<Placed> = geo.iter().zip(&poses).map(|(g, p)| Placed { object: g, pose: *p }).collect();
+        let placed: Vec<Placed> = geo
+            .iter()
+            .zip(&poses)
+            .map(|(g, p)| Placed {
+                object: g,
+                pose: *p,
+            })
+            .collect();
         let sc = SceneCollider::new(&placed);
         // Brute force.
         let full: Vec<Vec<bool>> = (0..3).map(|i| sc.dense_collision(i, &labels[i])).collect();
-        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> =
-            labels.iter().zip(&full).map(|(l, c)| (l, c.as_slice())).collect();
+        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> = labels
+            .iter()
+            .zip(&full)
+            .map(|(l, c)| (l, c.as_slice()))
+            .collect();
         let want = economic::economic_labels(&pairs).unwrap();
         // Lazy.
         let mut got = EconomicLabels::default();
@@ -1161,7 +1281,10 @@ mod dense_labels {
         for i in 0..3 {
             let lazy = sc.lazy_object(i, &labels[i]);
             economic::push_object(&mut got, &labels[i].points, i as u8, &lazy.per_point);
-            assert_eq!(lazy.graspness, economic::label_point_graspness(&labels[i], &full[i]).unwrap());
+            assert_eq!(
+                lazy.graspness,
+                economic::label_point_graspness(&labels[i], &full[i]).unwrap()
+            );
             tested += lazy.tested;
             positive += labels[i].scores.iter().filter(|&&m| m > 0.0).count() as u64;
             colliding += full[i].iter().filter(|&&c| c).count() as u64;
@@ -1180,17 +1303,38 @@ mod dense_labels {
     #[test]
     fn generated_scene_lazy_equals_brute_force() {
         let set = small_set();
-        let cfg = SceneConfig { num_objects: (3, 3), ..Default::default() };
+        let cfg = SceneConfig {
+            num_objects: (3, 3),
+            ..Default::default()
+        };
         let scene = Scene::generate(&set, &[0, 1, 2], &cfg, 5).unwrap();
-        let labels: Vec<DenseLabels> = scene.objects.iter().map(|o| label(&set[o.object])).collect();
-        let geo: Vec<LabelObject> =
-            scene.objects.iter().map(|o| LabelObject::new(&set[o.object].mesh).unwrap()).collect();
-        let placed: Vec<Placed> =
-            geo.iter().zip(&scene.objects).map(|(g, o)| Placed { object: g, pose: o.pose }).collect();
+        let labels: Vec<DenseLabels> = scene
+            .objects
+            .iter()
+            .map(|o| label(&set[o.object]))
+            .collect();
+        let geo: Vec<LabelObject> = scene
+            .objects
+            .iter()
+            .map(|o| LabelObject::new(&set[o.object].mesh).unwrap())
+            .collect();
+        let placed: Vec<Placed> = geo
+            .iter()
+            .zip(&scene.objects)
+            .map(|(g, o)| Placed {
+                object: g,
+                pose: o.pose,
+            })
+            .collect();
         let sc = SceneCollider::new(&placed);
-        let full: Vec<Vec<bool>> = (0..labels.len()).map(|i| sc.dense_collision(i, &labels[i])).collect();
-        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> =
-            labels.iter().zip(&full).map(|(l, c)| (l, c.as_slice())).collect();
+        let full: Vec<Vec<bool>> = (0..labels.len())
+            .map(|i| sc.dense_collision(i, &labels[i]))
+            .collect();
+        let pairs: Vec<(&DenseLabels, &economic::SceneCollisionRef)> = labels
+            .iter()
+            .zip(&full)
+            .map(|(l, c)| (l, c.as_slice()))
+            .collect();
         let want = economic::economic_labels(&pairs).unwrap();
         let mut got = EconomicLabels::default();
         for (i, l) in labels.iter().enumerate() {
@@ -1205,14 +1349,21 @@ mod dense_labels {
     #[test]
     fn dense_labels_cache_round_trip() {
         let set = small_set();
-        let dir = std::env::temp_dir().join(format!("econgrasp-dense-cache-{}", std::process::id()));
-        let p = DenseParams { spacing: 0.03, seed: 2 };
+        let dir =
+            std::env::temp_dir().join(format!("econgrasp-dense-cache-{}", std::process::id()));
+        let p = DenseParams {
+            spacing: 0.03,
+            seed: 2,
+        };
         let a = dense::dense_labels(&set[0].mesh, &p, Some(&dir), false, "box").unwrap();
         let files: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
         assert_eq!(files.len(), 1);
         let b = dense::dense_labels(&set[0].mesh, &p, Some(&dir), false, "box").unwrap();
         assert_eq!(a, b);
-        assert!(a.scores.iter().any(|&m| m == 0.1), "a box has grasps at the lowest μ class");
+        assert!(
+            a.scores.contains(&0.1),
+            "a box has grasps at the lowest μ class"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -1221,28 +1372,66 @@ mod dense_labels {
         let out = std::env::temp_dir().join(format!("econgrasp-synth-{}", std::process::id()));
         let exe = env!("CARGO_BIN_EXE_exporter");
         let st = std::process::Command::new(exe)
-            .args(["synth", "--procedural", "3", "--scenes", "1", "--views", "2", "--spacing", "0.03"])
-            .args(["--downscale", "8", "--dense", "--graspnet", "--quiet", "--json", "--out"])
+            .args([
+                "synth",
+                "--procedural",
+                "3",
+                "--scenes",
+                "1",
+                "--views",
+                "2",
+                "--spacing",
+                "0.03",
+            ])
+            .args([
+                "--downscale",
+                "8",
+                "--dense",
+                "--graspnet",
+                "--quiet",
+                "--json",
+                "--out",
+            ])
             .arg(&out)
             .output()
             .unwrap();
-        assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
         let s: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
         assert_eq!(s["frames"], 2);
         // The GraspNet layout reads back to the same frames and economic labels.
         let gn = out.join("graspnet");
-        let scene = econgrasp_exporter::graspnet::read_scene(&gn, 0, econgrasp_exporter::graspnet::Camera::Kinect).unwrap();
-        let f0 = econgrasp_exporter::dataset::TensorFile::open(&out.join("scenes/scene_0000/frames/0000.safetensors")).unwrap();
+        let scene = econgrasp_exporter::graspnet::read_scene(
+            &gn,
+            0,
+            econgrasp_exporter::graspnet::Camera::Kinect,
+        )
+        .unwrap();
+        let f0 = econgrasp_exporter::dataset::TensorFile::open(
+            &out.join("scenes/scene_0000/frames/0000.safetensors"),
+        )
+        .unwrap();
         assert_eq!(scene.frames[0].depth, f0.u16("depth").unwrap().1);
-        let (ours, _) = economic::read_safetensors(&out.join("scenes/scene_0000/economic.safetensors")).unwrap();
-        let theirs = economic::read_npz(&gn.join("economic_grasp_label_300views/scene_0000_labels.npz")).unwrap();
+        let (ours, _) =
+            economic::read_safetensors(&out.join("scenes/scene_0000/economic.safetensors"))
+                .unwrap();
+        let theirs =
+            economic::read_npz(&gn.join("economic_grasp_label_300views/scene_0000_labels.npz"))
+                .unwrap();
         assert_eq!(ours, theirs);
         let st = std::process::Command::new(exe)
             .args(["labels", "--json", "--dense", "--data"])
             .arg(&out)
             .output()
             .unwrap();
-        assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
         let r: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
         assert!(r["economic_bytes"].as_u64().unwrap() > 0);
         assert!(r["dense_bytes"].as_u64().unwrap() > r["economic_bytes"].as_u64().unwrap());

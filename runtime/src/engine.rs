@@ -133,7 +133,7 @@ impl SplitMix {
         z ^ (z >> 31)
     }
     fn below(&mut self, n: usize) -> usize {
-        ((self.next() >> 11) as u128 * n as u128 >> 53) as usize
+        (((self.next() >> 11) as u128 * n as u128) >> 53) as usize
     }
 }
 
@@ -338,7 +338,7 @@ impl Engine {
         }
         let n = self.cropped.len();
         let want = self.cfg.num_points;
-        let mut rng = SplitMix(0x5EED_0F_EC09_2A5F);
+        let mut rng = SplitMix(0x5EED_0FEC_092A_5F00);
         self.points.clear();
         if n == 0 {
             return;

@@ -249,7 +249,11 @@ mod model_format_cli {
 
         let cases: [(&str, Vec<u8>, &str); 4] = [
             ("empty", Vec::new(), "empty file"),
-            ("truncated", bytes[..bytes.len() * 2 / 3].to_vec(), "truncated file"),
+            (
+                "truncated",
+                bytes[..bytes.len() * 2 / 3].to_vec(),
+                "truncated file",
+            ),
             (
                 "garbage",
                 (0..10_000u32)
@@ -686,9 +690,14 @@ mod engine {
 
     /// A small model of the edge architecture with fewer points and seeds (fast in tests).
     pub fn small_model(quant: Quantization) -> Model {
-        let arch = ArchConfig { num_points: 3000, num_seeds: 128, ..ArchConfig::edge() };
+        let arch = ArchConfig {
+            num_points: 3000,
+            num_seeds: 128,
+            ..ArchConfig::edge()
+        };
         let header = model_format::new_header("edge", &arch, quant);
-        let (bytes, _) = model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
+        let (bytes, _) =
+            model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
         Model::from_bytes(&bytes).unwrap()
     }
 
@@ -714,17 +723,29 @@ mod engine {
     }
 
     fn orthonormal(r: &[f32; 9]) -> bool {
-        (0..3).all(|a| (0..3).all(|b| {
-            let d: f32 = (0..3).map(|k| r[k * 3 + a] * r[k * 3 + b]).sum();
-            (d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-4
-        }))
+        (0..3).all(|a| {
+            (0..3).all(|b| {
+                let d: f32 = (0..3).map(|k| r[k * 3 + a] * r[k * 3 + b]).sum();
+                (d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-4
+            })
+        })
     }
 
     #[test]
     fn detects_finite_grasps_best_first() {
         let model = small_model(Quantization::F32);
-        let opts = DetectOptions { all_seeds: true, ..Default::default() };
-        let mut engine = Engine::new(&model, Capacities { max_input_points: 50_000 }, opts).unwrap();
+        let opts = DetectOptions {
+            all_seeds: true,
+            ..Default::default()
+        };
+        let mut engine = Engine::new(
+            &model,
+            Capacities {
+                max_input_points: 50_000,
+            },
+            opts,
+        )
+        .unwrap();
         let grasps = engine.detect(&scene(8000, 1)).unwrap().to_vec();
         assert_eq!(grasps.len(), 128, "one grasp per seed");
         for w in grasps.windows(2) {
@@ -738,7 +759,11 @@ mod engine {
         // Same input, same output.
         assert_eq!(engine.detect(&scene(8000, 1)).unwrap(), &grasps[..]);
         // Top-K and NMS shrink the list.
-        engine.set_options(DetectOptions { top_k: 10, nms: true, ..opts });
+        engine.set_options(DetectOptions {
+            top_k: 10,
+            nms: true,
+            ..opts
+        });
         let few = engine.detect(&scene(8000, 1)).unwrap();
         assert!(few.len() <= 10 && !few.is_empty());
     }
@@ -746,7 +771,14 @@ mod engine {
     #[test]
     fn bad_clouds_give_errors_or_nothing() {
         let model = small_model(Quantization::F32);
-        let mut engine = Engine::new(&model, Capacities { max_input_points: 10_000 }, DetectOptions::default()).unwrap();
+        let mut engine = Engine::new(
+            &model,
+            Capacities {
+                max_input_points: 10_000,
+            },
+            DetectOptions::default(),
+        )
+        .unwrap();
         assert!(engine.detect(&[]).unwrap().is_empty());
         let mut c = scene(500, 2);
         c[7][1] = f32::NAN;
@@ -761,11 +793,17 @@ mod engine {
     #[test]
     fn detect_performs_no_heap_allocation() {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "engine::allocation_probe", "--test-threads=1", "--nocapture"])
+            .args([
+                "--exact",
+                "engine::allocation_probe",
+                "--test-threads=1",
+                "--nocapture",
+            ])
             .env("ECONGRASP_ALLOC_PROBE", "1")
             .output()
             .unwrap();
-        let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{text}");
         assert!(text.contains("allocation probe: 0 allocations"), "{text}");
     }
@@ -778,9 +816,23 @@ mod engine {
         let mut total = 0;
         for quant in [Quantization::F32, Quantization::Int8PerChannel] {
             let model = small_model(quant);
-            let opts = DetectOptions { all_seeds: true, nms: true, collision: true, top_k: 50, ..Default::default() };
-            let mut engine = Engine::new(&model, Capacities { max_input_points: 20_000 }, opts).unwrap();
-            let clouds: Vec<Vec<[f32; 3]>> = (0..8).map(|i| scene(500 + 2500 * i, i as u64)).collect();
+            let opts = DetectOptions {
+                all_seeds: true,
+                nms: true,
+                collision: true,
+                top_k: 50,
+                ..Default::default()
+            };
+            let mut engine = Engine::new(
+                &model,
+                Capacities {
+                    max_input_points: 20_000,
+                },
+                opts,
+            )
+            .unwrap();
+            let clouds: Vec<Vec<[f32; 3]>> =
+                (0..8).map(|i| scene(500 + 2500 * i, i as u64)).collect();
             assert!(allocs() > 0, "the counter sees the engine's own set-up");
             // Warm-up over every size once.
             for c in &clouds {
@@ -832,13 +884,27 @@ mod ipc {
             let _ = std::fs::remove_dir_all(&dir);
             std::fs::create_dir_all(&dir).unwrap();
             // A small edge model (fewer points and seeds than the preset: fast in tests).
-            let arch = ArchConfig { num_points: points, num_seeds: seeds, ..ArchConfig::edge() };
+            let arch = ArchConfig {
+                num_points: points,
+                num_seeds: seeds,
+                ..ArchConfig::edge()
+            };
             let header = model_format::new_header("edge", &arch, Quantization::F32);
-            let (bytes, _) = model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
+            let (bytes, _) =
+                model_format::model_bytes(&header, &mut |s| model_format::test_weights(s)).unwrap();
             std::fs::write(dir.join("m.safetensors"), bytes).unwrap();
             let flat: Vec<f32> = cloud(n, 7).into_iter().flatten().collect();
-            std::fs::write(dir.join("cloud.npy"), econgrasp_runtime::output::npy_f32_bytes(&[flat.len() / 3, 3], &flat)).unwrap();
-            Setup { service: format!("econgrasp_test/{prefix}"), prefix, dir, children: Vec::new() }
+            std::fs::write(
+                dir.join("cloud.npy"),
+                econgrasp_runtime::output::npy_f32_bytes(&[flat.len() / 3, 3], &flat),
+            )
+            .unwrap();
+            Setup {
+                service: format!("econgrasp_test/{prefix}"),
+                prefix,
+                dir,
+                children: Vec::new(),
+            }
         }
 
         fn path(&self, name: &str) -> String {
@@ -847,14 +913,17 @@ mod ipc {
 
         fn cmd(&self, bin: &str, args: &[&str]) -> Command {
             let mut c = Command::new(bin);
-            c.args(args).env("ECONGRASP_IPC_PREFIX", &self.prefix).stdin(Stdio::null());
+            c.args(args)
+                .env("ECONGRASP_IPC_PREFIX", &self.prefix)
+                .stdin(Stdio::null());
             c
         }
 
         /// Starts a child whose stderr goes to `<dir>/<log>`; returns its index.
         fn spawn(&mut self, mut c: Command, log: &str, stdout: Stdio) -> usize {
             let err = std::fs::File::create(self.dir.join(log)).unwrap();
-            self.children.push(c.stdout(stdout).stderr(err).spawn().unwrap());
+            self.children
+                .push(c.stdout(stdout).stderr(err).spawn().unwrap());
             self.children.len() - 1
         }
 
@@ -864,12 +933,29 @@ mod ipc {
 
         /// Starts `runtime serve` and waits until its ports exist.
         fn serve(&mut self) -> usize {
-            let c = self.cmd(env!("CARGO_BIN_EXE_runtime"), &["serve", "--model", &self.path("m.safetensors"), "--service", &self.service]);
+            let c = self.cmd(
+                env!("CARGO_BIN_EXE_runtime"),
+                &[
+                    "serve",
+                    "--model",
+                    &self.path("m.safetensors"),
+                    "--service",
+                    &self.service,
+                ],
+            );
             let i = self.spawn(c, "serve.log", Stdio::null());
             let deadline = Instant::now() + Duration::from_secs(15);
             while !self.log("serve.log").contains("serving") {
-                assert!(self.children[i].try_wait().unwrap().is_none(), "serve exited: {}", self.log("serve.log"));
-                assert!(Instant::now() < deadline, "serve did not start: {}", self.log("serve.log"));
+                assert!(
+                    self.children[i].try_wait().unwrap().is_none(),
+                    "serve exited: {}",
+                    self.log("serve.log")
+                );
+                assert!(
+                    Instant::now() < deadline,
+                    "serve did not start: {}",
+                    self.log("serve.log")
+                );
                 std::thread::sleep(Duration::from_millis(20));
             }
             i
@@ -879,7 +965,19 @@ mod ipc {
         fn publish(&mut self, rate: &str, count: &str) -> usize {
             let c = self.cmd(
                 env!("CARGO_BIN_EXE_runtime"),
-                &["publish", "--input", &self.path("cloud.npy"), "--service", &self.service, "--rate", rate, "--count", count, "--wait-subscriber", "10"],
+                &[
+                    "publish",
+                    "--input",
+                    &self.path("cloud.npy"),
+                    "--service",
+                    &self.service,
+                    "--rate",
+                    rate,
+                    "--count",
+                    count,
+                    "--wait-subscriber",
+                    "10",
+                ],
             );
             self.spawn(c, "publish.log", Stdio::null())
         }
@@ -917,7 +1015,11 @@ mod ipc {
 
         fn terminate(&self, i: usize) {
             let pid = self.children[i].id().to_string();
-            assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+            assert!(Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .unwrap()
+                .success());
         }
     }
 
@@ -936,7 +1038,11 @@ mod ipc {
                 for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
                     let p = e.path();
                     if e.file_name().to_string_lossy().starts_with(prefix) {
-                        let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                        let _ = if p.is_dir() {
+                            std::fs::remove_dir_all(&p)
+                        } else {
+                            std::fs::remove_file(&p)
+                        };
                     } else if p.is_dir() && depth > 0 {
                         let before = std::fs::read_dir(&p).map(|r| r.count()).unwrap_or(0);
                         sweep(&p, prefix, depth - 1);
@@ -980,7 +1086,14 @@ mod ipc {
     fn published_frame_yields_the_grasps_of_runtime_detect() {
         let mut t = Setup::new("a");
         let o = Command::new(env!("CARGO_BIN_EXE_runtime"))
-            .args(["detect", "--model", &t.path("m.safetensors"), "--input", &t.path("cloud.npy"), "--json"])
+            .args([
+                "detect",
+                "--model",
+                &t.path("m.safetensors"),
+                "--input",
+                &t.path("cloud.npy"),
+                "--json",
+            ])
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -991,11 +1104,21 @@ mod ipc {
         let c = t.controller(&["--once", "--json", "--give-up", "15"], "controller.log");
         t.publish("20", "300");
         let (code, out) = t.finish(c, Duration::from_secs(18));
-        assert_eq!(code, Some(0), "controller: {}\nserve: {}\npublish: {}", t.log("controller.log"), t.log("serve.log"), t.log("publish.log"));
+        assert_eq!(
+            code,
+            Some(0),
+            "controller: {}\nserve: {}\npublish: {}",
+            t.log("controller.log"),
+            t.log("serve.log"),
+            t.log("publish.log")
+        );
         let frame = json(&out);
         assert_eq!(frame["status"], 0);
         assert_eq!(frame["rejected"], 0);
-        assert_eq!(frame["grasps"], detected, "grasps over IPC differ from runtime detect");
+        assert_eq!(
+            frame["grasps"], detected,
+            "grasps over IPC differ from runtime detect"
+        );
         assert!(frame["command"]["position"].is_array());
     }
 
@@ -1015,16 +1138,28 @@ mod ipc {
                 }
             }
         });
-        let line = rx.recv_timeout(Duration::from_secs(15)).unwrap_or_else(|_| panic!("no frame at the first controller: {}", t.log("serve.log")));
+        let line = rx
+            .recv_timeout(Duration::from_secs(15))
+            .unwrap_or_else(|_| panic!("no frame at the first controller: {}", t.log("serve.log")));
         assert!(line.starts_with("frame "), "{line}");
         t.children[first].kill().unwrap(); // SIGKILL mid-stream: no cleanup in that process
         t.children[first].wait().unwrap();
 
         std::thread::sleep(Duration::from_millis(300));
-        assert!(t.alive(serve), "serve died with the controller: {}", t.log("serve.log"));
+        assert!(
+            t.alive(serve),
+            "serve died with the controller: {}",
+            t.log("serve.log")
+        );
         let second = t.controller(&["--once", "--json", "--give-up", "10"], "controller2.log");
         let (code, out) = t.finish(second, Duration::from_secs(12));
-        assert_eq!(code, Some(0), "second controller: {}\nserve: {}", t.log("controller2.log"), t.log("serve.log"));
+        assert_eq!(
+            code,
+            Some(0),
+            "second controller: {}\nserve: {}",
+            t.log("controller2.log"),
+            t.log("serve.log")
+        );
         assert_eq!(json(&out)["status"], 0);
         assert!(t.alive(serve), "{}", t.log("serve.log"));
 
@@ -1032,7 +1167,11 @@ mod ipc {
         t.terminate(serve);
         let (code, _) = t.finish(serve, Duration::from_secs(5));
         assert_eq!(code, Some(0), "{}", t.log("serve.log"));
-        assert!(t.log("serve.log").contains("served "), "{}", t.log("serve.log"));
+        assert!(
+            t.log("serve.log").contains("served "),
+            "{}",
+            t.log("serve.log")
+        );
         t.children[publisher].kill().unwrap();
     }
 
@@ -1046,9 +1185,21 @@ mod ipc {
         let grasp_name = eipc::grasp_service(&t.service);
         let cloud_svc = eipc::open_pubsub::<PointCloudFrame>(&node, &cloud_name).unwrap();
         let publisher = cloud_svc.publisher_builder().create().unwrap();
-        let notifier = eipc::open_event(&node, &cloud_name).unwrap().notifier_builder().create().unwrap();
-        let subscriber = eipc::open_pubsub::<GraspFrame>(&node, &grasp_name).unwrap().subscriber_builder().create().unwrap();
-        let listener = eipc::open_event(&node, &grasp_name).unwrap().listener_builder().create().unwrap();
+        let notifier = eipc::open_event(&node, &cloud_name)
+            .unwrap()
+            .notifier_builder()
+            .create()
+            .unwrap();
+        let subscriber = eipc::open_pubsub::<GraspFrame>(&node, &grasp_name)
+            .unwrap()
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        let listener = eipc::open_event(&node, &grasp_name)
+            .unwrap()
+            .listener_builder()
+            .create()
+            .unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);
         while cloud_svc.dynamic_config().number_of_subscribers() == 0 {
             assert!(Instant::now() < deadline, "serve never subscribed");
@@ -1056,8 +1207,8 @@ mod ipc {
         }
 
         let good = cloud(4000, 7); // the cloud of the other tests: it has grasps
-        // Sends a frame with `count` (may exceed capacity) and the given points; returns the
-        // grasp frame that answers it as (status, count, rejected).
+                                   // Sends a frame with `count` (may exceed capacity) and the given points; returns the
+                                   // grasp frame that answers it as (status, count, rejected).
         let exchange = |seq: u64, count: u32, points: &[[f32; 3]]| -> (u32, u32, u32) {
             let mut s = publisher.loan_uninit().unwrap();
             let s = unsafe {
@@ -1067,14 +1218,19 @@ mod ipc {
                 (*p).frame_id = eipc::frame_id("test");
                 (*p).count = count;
                 (*p)._pad = 0;
-                (std::ptr::addr_of_mut!((*p).points) as *mut [f32; 3]).copy_from_nonoverlapping(points.as_ptr(), points.len());
+                (std::ptr::addr_of_mut!((*p).points) as *mut [f32; 3])
+                    .copy_from_nonoverlapping(points.as_ptr(), points.len());
                 s.assume_init()
             };
             s.send().unwrap();
             notifier.notify().unwrap();
             let deadline = Instant::now() + Duration::from_secs(10);
             loop {
-                assert!(Instant::now() < deadline, "no answer to frame {seq}: {}", t.log("serve.log"));
+                assert!(
+                    Instant::now() < deadline,
+                    "no answer to frame {seq}: {}",
+                    t.log("serve.log")
+                );
                 let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
                 while let Some(g) = subscriber.receive().unwrap() {
                     if g.payload().source_seq == seq {
@@ -1086,16 +1242,31 @@ mod ipc {
         };
 
         let over = (eipc::MAX_CLOUD_POINTS + 1) as u32;
-        assert_eq!(exchange(0, over, &[]), (eipc::STATUS_REFUSED, 0, 1), "count over capacity");
+        assert_eq!(
+            exchange(0, over, &[]),
+            (eipc::STATUS_REFUSED, 0, 1),
+            "count over capacity"
+        );
         let mut nan = good.clone();
         nan[1234][2] = f32::NAN;
-        assert_eq!(exchange(1, nan.len() as u32, &nan), (eipc::STATUS_REFUSED, 0, 2), "NaN point");
+        assert_eq!(
+            exchange(1, nan.len() as u32, &nan),
+            (eipc::STATUS_REFUSED, 0, 2),
+            "NaN point"
+        );
         let (status, count, rejected) = exchange(2, good.len() as u32, &good);
-        assert_eq!((status, rejected), (eipc::STATUS_OK, 2), "serving goes on after refusals");
+        assert_eq!(
+            (status, rejected),
+            (eipc::STATUS_OK, 2),
+            "serving goes on after refusals"
+        );
         assert!(count > 0);
         assert!(t.alive(serve));
         let log = t.log("serve.log");
-        assert!(log.contains("exceeds") && log.contains("not finite"), "{log}");
+        assert!(
+            log.contains("exceeds") && log.contains("not finite"),
+            "{log}"
+        );
     }
 
     /// IPC and end-to-end latency over many frames, three processes (benches/README.md, "IPC
@@ -1105,17 +1276,30 @@ mod ipc {
     #[ignore]
     fn latency() {
         let var = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
-        let (frames, rate) = (var("ECONGRASP_IPC_FRAMES", "3000"), var("ECONGRASP_IPC_RATE", "200"));
+        let (frames, rate) = (
+            var("ECONGRASP_IPC_FRAMES", "3000"),
+            var("ECONGRASP_IPC_RATE", "200"),
+        );
         let mut t = Setup::sized("lat", 1024, 64, 1500);
         let serve = t.serve();
-        let c = t.controller(&["--frames", &frames, "--give-up", "20", "--timeout", "5"], "controller.log");
+        let c = t.controller(
+            &["--frames", &frames, "--give-up", "20", "--timeout", "5"],
+            "controller.log",
+        );
         std::thread::sleep(Duration::from_millis(300));
         // The camera runs until the controller has its frames (serve may be slower than `rate`:
         // then it skips frames and end-to-end includes the wait for the frame in progress).
         let camera = t.publish(&rate, "100000000");
         let (code, out) = t.finish(c, Duration::from_secs(600));
         t.children[camera].kill().unwrap();
-        assert_eq!(code, Some(0), "{}\n{}\n{}", t.log("controller.log"), t.log("serve.log"), t.log("publish.log"));
+        assert_eq!(
+            code,
+            Some(0),
+            "{}\n{}\n{}",
+            t.log("controller.log"),
+            t.log("serve.log"),
+            t.log("publish.log")
+        );
         t.terminate(serve);
         let _ = t.finish(serve, Duration::from_secs(5));
         println!("latency: {}", out.trim());
@@ -1138,7 +1322,8 @@ mod bench {
             ..ArchConfig::edge()
         };
         let header = model_format::new_header("edge", &arch, quant);
-        let (bytes, _) = model_format::model_bytes(&header, &mut model_format::test_weights).unwrap();
+        let (bytes, _) =
+            model_format::model_bytes(&header, &mut model_format::test_weights).unwrap();
         let dir = std::env::temp_dir().join(format!("econgrasp-bench-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         // One file per test: the tests run in parallel.
@@ -1164,7 +1349,9 @@ mod bench {
     }
 
     fn finite(v: &serde_json::Value, key: &str) -> f64 {
-        let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {v}"));
+        let x = v[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} missing in {v}"));
         assert!(x.is_finite(), "{key} = {x}");
         x
     }
@@ -1189,7 +1376,11 @@ mod bench {
             assert_eq!(v["allocations_per_frame"].as_f64(), Some(0.0), "{v}");
             assert_eq!(v["allocations_total"].as_u64(), Some(0));
             assert_eq!(v["quantization"], quant.as_str());
-            assert_eq!(v["stats"]["seeds"].as_u64(), Some(64), "--all-seeds keeps all M");
+            assert_eq!(
+                v["stats"]["seeds"].as_u64(),
+                Some(64),
+                "--all-seeds keeps all M"
+            );
             assert_eq!(v["threads"].as_u64(), Some(2));
             assert!(v["kernel_path"].as_str().is_some_and(|s| !s.is_empty()));
             assert!(v["cpu"].as_str().is_some());
@@ -1222,7 +1413,10 @@ mod bench {
             assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);
             let mb = v["model_bytes"].as_u64().unwrap();
             assert_eq!(mb, std::fs::metadata(&model).unwrap().len());
-            assert_eq!(v["rss_limit_bytes"].as_u64(), Some(2 * mb + 64 * 1024 * 1024));
+            assert_eq!(
+                v["rss_limit_bytes"].as_u64(),
+                Some(2 * mb + 64 * 1024 * 1024)
+            );
             assert!(v["rss_within_limit"].is_boolean());
             println!(
                 "{}: total p50 {:.2} ms, {:.3} GFLOP, kernels {}",
@@ -1240,8 +1434,16 @@ mod bench {
         let v = bench_json(&["--model", model.to_str().unwrap(), "--compare-int8"]);
         let r = &v["report"];
         let layers = r["layers"].as_array().unwrap();
-        let names: Vec<&str> = layers.iter().map(|l| l["layer"].as_str().unwrap()).collect();
-        for want in ["backbone.stem", "backbone.final", "view.score", "grasp_head.score"] {
+        let names: Vec<&str> = layers
+            .iter()
+            .map(|l| l["layer"].as_str().unwrap())
+            .collect();
+        for want in [
+            "backbone.stem",
+            "backbone.final",
+            "view.score",
+            "grasp_head.score",
+        ] {
             assert!(names.contains(&want), "{want} not in {names:?}");
         }
         for l in layers {
@@ -1249,10 +1451,20 @@ mod bench {
             assert!((0.0..1.0).contains(&rel), "{l}");
         }
         // The stem sees only the weight rounding (0.4 % per weight, summed over neighbours).
-        assert!(layers[0]["rel_max_abs"].as_f64().unwrap() < 0.05, "{}", layers[0]);
+        assert!(
+            layers[0]["rel_max_abs"].as_f64().unwrap() < 0.05,
+            "{}",
+            layers[0]
+        );
         let g = &r["grasps"];
         assert_eq!(g["seeds"].as_u64(), Some(64));
-        for k in ["same_view", "same_angle", "same_depth", "same_all", "top50_overlap"] {
+        for k in [
+            "same_view",
+            "same_angle",
+            "same_depth",
+            "same_all",
+            "top50_overlap",
+        ] {
             assert!((0.0..=1.0).contains(&finite(g, k)), "{k}: {g}");
         }
         assert!(finite(g, "score_max_abs") >= 0.0 && finite(g, "width_max_abs") >= 0.0);
