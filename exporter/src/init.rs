@@ -18,6 +18,7 @@ use econgrasp_runtime::model_format::{
     self, arch, ArchConfig, LayerKind, LayerSpec, LayerWeights, Quantization,
 };
 use econgrasp_runtime::nn::fold_batch_norm;
+use econgrasp_runtime::rng::SplitMix64;
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -54,30 +55,22 @@ pub struct Args {
     pub json: bool,
 }
 
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E3779B97F4A7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-    z ^ (z >> 31)
-}
-
 /// A small deterministic generator: splitmix64 for uniforms, Box-Muller for normals.
 pub struct Rng {
-    state: u64,
+    stream: SplitMix64,
     spare: Option<f64>,
 }
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
         Rng {
-            state: seed,
+            stream: SplitMix64::new(seed),
             spare: None,
         }
     }
     /// Uniform in [0, 1).
     pub fn unit(&mut self) -> f64 {
-        (splitmix64(&mut self.state) >> 11) as f64 * (2f64).powi(-53)
+        self.stream.unit_f64()
     }
     /// Uniform in [-b, b).
     pub fn uniform(&mut self, b: f64) -> f64 {

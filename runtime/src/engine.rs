@@ -16,6 +16,7 @@ use crate::grasp::Grasp;
 use crate::heads::{Heads, HeadsWorkspace};
 use crate::model_format::{ArchConfig, FormatError, Model};
 use crate::nms::{self, NmsParams};
+use crate::rng::SplitMix64;
 use crate::voxel::Voxelizer;
 
 /// Capacities the engine preallocates for.
@@ -120,21 +121,6 @@ pub struct Engine {
     len: usize,
     stats: FrameStats,
     timings: [(&'static str, Duration); STAGES.len()],
-}
-
-/// Deterministic generator for point sampling (re-seeded every frame: same cloud, same result).
-struct SplitMix(u64);
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (((self.next() >> 11) as u128 * n as u128) >> 53) as usize
-    }
 }
 
 impl Engine {
@@ -338,7 +324,8 @@ impl Engine {
         }
         let n = self.cropped.len();
         let want = self.cfg.num_points;
-        let mut rng = SplitMix(0x5EED_0FEC_092A_5F00);
+        // Re-seeded every frame: the same cloud gives the same sample.
+        let mut rng = SplitMix64::new(0x5EED_0FEC_092A_5F00);
         self.points.clear();
         if n == 0 {
             return;

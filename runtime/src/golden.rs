@@ -4,12 +4,7 @@
 
 use std::collections::HashMap;
 
-fn splitmix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E3779B97F4A7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-    z ^ (z >> 31)
-}
+use crate::rng::mix64 as splitmix64;
 
 /// `uniform(t, n)[j]` in [-1, 1), in f64.
 pub fn uniform(t: u64, n: usize) -> Vec<f64> {

@@ -24,6 +24,7 @@ pub mod model_format;
 pub mod nms;
 pub mod nn;
 pub mod output;
+pub mod rng;
 pub mod sparse_conv;
 pub mod views;
 pub mod voxel;

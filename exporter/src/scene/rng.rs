@@ -7,14 +7,7 @@ pub struct Rng {
     state: u64,
 }
 
-/// One splitmix64 step of `x`: a good 64-bit hash, used to derive independent streams.
-#[inline]
-pub fn mix64(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use econgrasp_runtime::rng::mix64;
 
 impl Rng {
     pub fn new(seed: u64) -> Rng {
@@ -29,11 +22,9 @@ impl Rng {
     }
 
     pub fn next_u64(&mut self) -> u64 {
+        let r = mix64(self.state);
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        r
     }
 
     /// Uniform in [0, 1).
