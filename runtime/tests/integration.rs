@@ -933,16 +933,15 @@ mod ipc {
 
         /// Starts `runtime serve` and waits until its ports exist.
         fn serve(&mut self) -> usize {
-            let c = self.cmd(
-                env!("CARGO_BIN_EXE_runtime"),
-                &[
-                    "serve",
-                    "--model",
-                    &self.path("m.safetensors"),
-                    "--service",
-                    &self.service,
-                ],
-            );
+            self.serve_with(&[])
+        }
+
+        /// `runtime serve` with extra arguments (e.g. `--input depth`).
+        fn serve_with(&mut self, extra: &[&str]) -> usize {
+            let model = self.path("m.safetensors");
+            let mut args = vec!["serve", "--model", &model, "--service", &self.service];
+            args.extend_from_slice(extra);
+            let c = self.cmd(env!("CARGO_BIN_EXE_runtime"), &args);
             let i = self.spawn(c, "serve.log", Stdio::null());
             let deadline = Instant::now() + Duration::from_secs(15);
             while !self.log("serve.log").contains("serving") {
@@ -963,22 +962,27 @@ mod ipc {
 
         /// Replays the test cloud as camera frames.
         fn publish(&mut self, rate: &str, count: &str) -> usize {
-            let c = self.cmd(
-                env!("CARGO_BIN_EXE_runtime"),
-                &[
-                    "publish",
-                    "--input",
-                    &self.path("cloud.npy"),
-                    "--service",
-                    &self.service,
-                    "--rate",
-                    rate,
-                    "--count",
-                    count,
-                    "--wait-subscriber",
-                    "10",
-                ],
-            );
+            let input = self.path("cloud.npy");
+            self.publish_with(&input, rate, count, &[])
+        }
+
+        /// Replays `input` with extra arguments (e.g. `--as-depth --intrinsics ...`).
+        fn publish_with(&mut self, input: &str, rate: &str, count: &str, extra: &[&str]) -> usize {
+            let mut args = vec![
+                "publish",
+                "--input",
+                input,
+                "--service",
+                &self.service,
+                "--rate",
+                rate,
+                "--count",
+                count,
+                "--wait-subscriber",
+                "10",
+            ];
+            args.extend_from_slice(extra);
+            let c = self.cmd(env!("CARGO_BIN_EXE_runtime"), &args);
             self.spawn(c, "publish.log", Stdio::null())
         }
 
@@ -1120,6 +1124,71 @@ mod ipc {
             "grasps over IPC differ from runtime detect"
         );
         assert!(frame["command"]["position"].is_array());
+    }
+
+    /// A 64×48 depth image (mm): a table at 600 mm with a 20×16-pixel box top at 550 mm.
+    fn write_depth_png(path: &str) {
+        let (w, h) = (64u32, 48u32);
+        let mut bytes = Vec::with_capacity((w * h * 2) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let d: u16 = if (22..42).contains(&u) && (16..32).contains(&v) {
+                    550
+                } else {
+                    600
+                };
+                bytes.extend_from_slice(&d.to_be_bytes());
+            }
+        }
+        let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+        let mut enc = png::Encoder::new(f, w, h);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Sixteen);
+        enc.write_header()
+            .unwrap()
+            .write_image_data(&bytes)
+            .unwrap();
+    }
+
+    #[test]
+    fn depth_frames_yield_the_grasps_of_runtime_detect() {
+        let mut t = Setup::new("d");
+        let png = t.path("depth.png");
+        write_depth_png(&png);
+        let k = "60,60,31.5,23.5";
+        let o = Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .args([
+                "detect",
+                "--model",
+                &t.path("m.safetensors"),
+                "--input",
+                &png,
+            ])
+            .args(["--intrinsics", k, "--all-seeds", "--json"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let detected = json(&String::from_utf8_lossy(&o.stdout))["grasps"].clone();
+        assert!(!detected.as_array().unwrap().is_empty());
+
+        t.serve_with(&["--input", "depth", "--all-seeds"]);
+        let c = t.controller(&["--once", "--json", "--give-up", "15"], "controller.log");
+        t.publish_with(&png, "20", "300", &["--as-depth", "--intrinsics", k]);
+        let (code, out) = t.finish(c, Duration::from_secs(18));
+        assert_eq!(
+            code,
+            Some(0),
+            "controller: {}\nserve: {}\npublish: {}",
+            t.log("controller.log"),
+            t.log("serve.log"),
+            t.log("publish.log")
+        );
+        let frame = json(&out);
+        assert_eq!(frame["status"], 0);
+        assert_eq!(
+            frame["grasps"], detected,
+            "grasps over IPC differ from runtime detect"
+        );
     }
 
     #[test]
