@@ -10,9 +10,10 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
+use crate::flags::{DepthFlags, DetectFlags};
 use anyhow::{bail, Context, Result};
 use econgrasp_runtime::bench::{self, Summary};
-use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
+use econgrasp_runtime::engine::{Capacities, Engine};
 use econgrasp_runtime::input::{self, DepthImage, Intrinsics};
 use econgrasp_runtime::kernels;
 use econgrasp_runtime::model_format::Model;
@@ -62,18 +63,8 @@ pub struct Args {
     /// Point cloud (PLY, NPY) or depth PNG (with --intrinsics); default: a synthetic tabletop.
     #[arg(long)]
     pub input: Option<PathBuf>,
-    /// Depth PNG intrinsics fx,fy,cx,cy (pixels).
-    #[arg(long)]
-    pub intrinsics: Option<Intrinsics>,
-    /// Depth units per metre of a depth PNG.
-    #[arg(long, default_value_t = 1000.0)]
-    pub depth_scale: f32,
-    /// Workspace mask PNG for a depth PNG (nonzero = keep).
-    #[arg(long)]
-    pub workspace_mask: Option<PathBuf>,
-    /// Workspace box in the camera frame: xmin,xmax,ymin,ymax,zmin,zmax (metres).
-    #[arg(long, value_parser = crate::detect::parse_workspace)]
-    pub workspace: Option<[f32; 6]>,
+    #[command(flatten)]
+    pub depth: DepthFlags,
     /// Measured frames.
     #[arg(long, default_value_t = 20)]
     pub frames: usize,
@@ -83,18 +74,8 @@ pub struct Args {
     /// Threads for the large products (default: ECONGRASP_THREADS or all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Sample seeds from every point, ignoring the graspness mask (worst case: all M seeds).
-    #[arg(long)]
-    pub all_seeds: bool,
-    /// GraspNet NMS (0.03 m, 30°).
-    #[arg(long)]
-    pub nms: bool,
-    /// Model-free collision filter against the input cloud.
-    #[arg(long)]
-    pub collision: bool,
-    /// Keep the K best grasps.
-    #[arg(long, default_value_t = 50)]
-    pub top: usize,
+    #[command(flatten)]
+    pub detect: DetectFlags,
     /// Instead of timing: run the same weights as f32 and int8 on the frame (all seeds) and
     /// report each layer's output error and the decoded grasps' agreement.
     #[arg(long)]
@@ -133,14 +114,14 @@ impl Frame {
         if !is_png {
             return Ok((Frame::Cloud(input::read_points(path, None)?), name));
         }
-        let Some(k) = a.intrinsics else {
+        let Some(k) = a.depth.intrinsics else {
             bail!("{name} is a depth PNG: give --intrinsics fx,fy,cx,cy");
         };
-        if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
+        if !(a.depth.depth_scale.is_finite() && a.depth.depth_scale > 0.0) {
             bail!("--depth-scale must be finite and > 0");
         }
         let image = input::read_depth_png(path)?;
-        let mask = match &a.workspace_mask {
+        let mask = match &a.depth.workspace_mask {
             Some(m) => {
                 let (w, h, data) = input::read_mask_png(m)?;
                 if (w, h) != (image.width, image.height) {
@@ -161,7 +142,7 @@ impl Frame {
                 image,
                 mask,
                 k,
-                scale: a.depth_scale,
+                scale: a.depth.depth_scale,
                 points,
             },
             name,
@@ -239,13 +220,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.compare_int8 {
         return compare(&a, &model, frame.points().to_vec(), &source);
     }
-    let opts = DetectOptions {
-        top_k: a.top,
-        nms: a.nms,
-        collision: a.collision,
-        workspace: a.workspace,
-        all_seeds: a.all_seeds,
-    };
+    let opts = a.detect.options();
     let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
     let depth_input = matches!(frame, Frame::Depth { .. });
 
@@ -363,7 +338,7 @@ pub fn run(a: Args) -> Result<()> {
             "kernel_path": kernels::active_path(),
             "cpu": cpu_model(),
             "loadavg": loadavg(),
-            "options": {"all_seeds": a.all_seeds, "nms": a.nms, "collision": a.collision, "top": a.top},
+            "options": {"all_seeds": a.detect.all_seeds, "nms": a.detect.nms, "collision": a.detect.collision, "top": a.detect.top},
             "stats": {
                 "input_points": stats.input_points, "sampled_points": stats.sampled_points,
                 "voxels": stats.voxels, "graspable_points": stats.graspable_points,
@@ -411,7 +386,7 @@ pub fn run(a: Args) -> Result<()> {
         stats.graspable_points,
         stats.seeds,
         model.arch().num_seeds,
-        if a.all_seeds { " (--all-seeds)" } else { "" },
+        if a.detect.all_seeds { " (--all-seeds)" } else { "" },
         stats.grasps
     );
     println!(

@@ -3,9 +3,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::flags::{DepthFlags, DetectFlags};
 use anyhow::{bail, Context, Result};
-use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
-use econgrasp_runtime::input::{self, DepthParams, Intrinsics};
+use econgrasp_runtime::engine::{Capacities, Engine};
+use econgrasp_runtime::input::{self, DepthParams};
 use econgrasp_runtime::model_format::Model;
 use econgrasp_runtime::output;
 
@@ -17,30 +18,10 @@ pub struct Args {
     /// Point cloud: PLY (ascii or binary xyz), NPY (N×3 f32/f64), or a depth PNG (with --intrinsics).
     #[arg(long)]
     pub input: PathBuf,
-    /// Depth PNG intrinsics fx,fy,cx,cy (pixels).
-    #[arg(long)]
-    pub intrinsics: Option<Intrinsics>,
-    /// Depth units per metre of a depth PNG.
-    #[arg(long, default_value_t = 1000.0)]
-    pub depth_scale: f32,
-    /// Workspace mask PNG for a depth PNG (nonzero = keep).
-    #[arg(long)]
-    pub workspace_mask: Option<PathBuf>,
-    /// Workspace box in the camera frame: xmin,xmax,ymin,ymax,zmin,zmax (metres).
-    #[arg(long, value_parser = parse_workspace)]
-    pub workspace: Option<[f32; 6]>,
-    /// Keep the K best grasps.
-    #[arg(long, default_value_t = 50)]
-    pub top: usize,
-    /// GraspNet NMS (0.03 m, 30°).
-    #[arg(long)]
-    pub nms: bool,
-    /// Model-free collision filter against the input cloud.
-    #[arg(long)]
-    pub collision: bool,
-    /// Sample seeds from every point, ignoring the graspness mask.
-    #[arg(long)]
-    pub all_seeds: bool,
+    #[command(flatten)]
+    pub depth: DepthFlags,
+    #[command(flatten)]
+    pub detect: DetectFlags,
     /// Write the grasps: `.npy` ((N,17) float32, graspnetAPI GraspGroup layout) or `.json`.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -52,56 +33,31 @@ pub struct Args {
     pub json: bool,
 }
 
-pub fn parse_workspace(s: &str) -> Result<[f32; 6], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f32>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())?;
-    let b: [f32; 6] = v
-        .try_into()
-        .map_err(|_| "expected 6 numbers: xmin,xmax,ymin,ymax,zmin,zmax".to_string())?;
-    if !b.iter().all(|x| x.is_finite()) || b[0] >= b[1] || b[2] >= b[3] || b[4] >= b[5] {
-        return Err("workspace bounds must be finite with min < max".into());
-    }
-    Ok(b)
-}
-
 /// Reads the input file as a cloud (depth PNGs need intrinsics).
 pub fn read_input(a: &Args) -> Result<Vec<[f32; 3]>> {
     let is_png = a
         .input
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("png"));
-    let depth = match (is_png, a.intrinsics) {
+    let depth = match (is_png, a.depth.intrinsics) {
         (true, None) => bail!(
             "{} is a depth PNG: give --intrinsics fx,fy,cx,cy",
             a.input.display()
         ),
         (true, Some(k)) => Some(DepthParams {
             intrinsics: k,
-            depth_scale: a.depth_scale,
-            mask: a.workspace_mask.clone(),
+            depth_scale: a.depth.depth_scale,
+            mask: a.depth.workspace_mask.clone(),
         }),
         (false, _) => None,
     };
     Ok(input::read_points(&a.input, depth.as_ref())?)
 }
 
-pub fn options(a: &Args) -> DetectOptions {
-    DetectOptions {
-        top_k: a.top,
-        nms: a.nms,
-        collision: a.collision,
-        workspace: a.workspace,
-        all_seeds: a.all_seeds,
-    }
-}
-
 pub fn run(a: Args) -> Result<()> {
     let model = Model::load(&a.model).with_context(|| format!("loading {}", a.model.display()))?;
     let cloud = read_input(&a).with_context(|| format!("reading {}", a.input.display()))?;
-    let mut engine = Engine::new(&model, Capacities::for_model(&model), options(&a))?;
+    let mut engine = Engine::new(&model, Capacities::for_model(&model), a.detect.options())?;
     let t0 = Instant::now();
     let grasps = engine.detect(&cloud)?.to_vec();
     let total = t0.elapsed();

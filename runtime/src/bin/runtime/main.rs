@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod detect;
+mod flags;
 mod inspect;
 mod publish;
 mod serve;

@@ -17,8 +17,9 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use crate::flags::DetectFlags;
 use anyhow::{Context, Result};
-use econgrasp_runtime::engine::{Capacities, DetectError, DetectOptions, Engine};
+use econgrasp_runtime::engine::{Capacities, DetectError, Engine};
 use econgrasp_runtime::grasp::GRASP_LEN;
 use econgrasp_runtime::input::{self, Intrinsics};
 use econgrasp_runtime::ipc::{
@@ -40,21 +41,8 @@ pub struct Args {
     /// Intrinsics fx,fy,cx,cy overriding those carried by depth frames.
     #[arg(long)]
     intrinsics: Option<Intrinsics>,
-    /// Workspace box in the camera frame: xmin,xmax,ymin,ymax,zmin,zmax (metres).
-    #[arg(long, value_parser = crate::detect::parse_workspace)]
-    workspace: Option<[f32; 6]>,
-    /// Grasps per frame (at most 256).
-    #[arg(long, default_value_t = 50)]
-    top: usize,
-    /// Apply GraspNet NMS.
-    #[arg(long)]
-    nms: bool,
-    /// Apply the model-free collision filter against the input cloud.
-    #[arg(long)]
-    collision: bool,
-    /// Sample seeds from every point, ignoring the graspness mask (for untrained models).
-    #[arg(long)]
-    all_seeds: bool,
+    #[command(flatten)]
+    detect: DetectFlags,
     /// Stop after this many frames (default: serve until SIGINT/SIGTERM).
     #[arg(long)]
     max_frames: Option<u64>,
@@ -72,13 +60,9 @@ struct Stats {
 
 pub fn run(a: Args) -> Result<()> {
     let model = Model::load(&a.model).with_context(|| format!("loading {}", a.model.display()))?;
-    let opts = DetectOptions {
-        top_k: a.top.min(MAX_FRAME_GRASPS),
-        nms: a.nms,
-        collision: a.collision,
-        workspace: a.workspace,
-        all_seeds: a.all_seeds,
-    };
+    let mut opts = a.detect.options();
+    // A grasp frame holds at most MAX_FRAME_GRASPS.
+    opts.top_k = opts.top_k.min(MAX_FRAME_GRASPS);
     let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
     let mut depth_points = vec![[0f32; 3]; ipc::MAX_DEPTH_PIXELS];
 
