@@ -102,7 +102,24 @@ impl Mesh {
     /// (`vertex_indices` or `vertex_index`, polygons fan-triangulated); other elements and
     /// properties are skipped.
     pub fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
-        ply::parse(bytes)
+        let (vertices, faces) =
+            econgrasp_runtime::input::parse_ply_mesh(bytes).map_err(anyhow::Error::msg)?;
+        let mut triangles = Vec::new();
+        for f in &faces {
+            for k in 1..f.len().saturating_sub(1) {
+                triangles.push([f[0], f[k], f[k + 1]]);
+            }
+        }
+        ensure!(!triangles.is_empty(), "mesh has no faces");
+        let nv = vertices.len() as u32;
+        ensure!(
+            triangles.iter().flatten().all(|&i| i < nv),
+            "face index out of range"
+        );
+        Ok(Mesh {
+            vertices,
+            triangles,
+        })
     }
 
     /// Writes the mesh as an OBJ (for looking at procedural objects in a viewer).
@@ -383,218 +400,6 @@ mod stable {
         let num = a.dot(b.cross(c));
         let den = la * lb * lc + a.dot(b) * lc + a.dot(c) * lb + b.dot(c) * la;
         2.0 * num.atan2(den)
-    }
-}
-
-mod ply {
-    use super::*;
-
-    #[derive(Clone, Copy, Debug, PartialEq)]
-    enum Ty {
-        I8,
-        U8,
-        I16,
-        U16,
-        I32,
-        U32,
-        F32,
-        F64,
-    }
-
-    impl Ty {
-        fn parse(s: &str) -> Result<Ty> {
-            Ok(match s {
-                "char" | "int8" => Ty::I8,
-                "uchar" | "uint8" => Ty::U8,
-                "short" | "int16" => Ty::I16,
-                "ushort" | "uint16" => Ty::U16,
-                "int" | "int32" => Ty::I32,
-                "uint" | "uint32" => Ty::U32,
-                "float" | "float32" => Ty::F32,
-                "double" | "float64" => Ty::F64,
-                _ => bail!("unknown PLY type {s}"),
-            })
-        }
-        fn size(self) -> usize {
-            match self {
-                Ty::I8 | Ty::U8 => 1,
-                Ty::I16 | Ty::U16 => 2,
-                Ty::I32 | Ty::U32 | Ty::F32 => 4,
-                Ty::F64 => 8,
-            }
-        }
-    }
-
-    enum Prop {
-        Scalar(String, Ty),
-        List(String, Ty, Ty),
-    }
-
-    struct Element {
-        name: String,
-        count: usize,
-        props: Vec<Prop>,
-    }
-
-    #[derive(PartialEq, Clone, Copy)]
-    enum Format {
-        Ascii,
-        Le,
-        Be,
-    }
-
-    /// Reads scalars from the body: either whitespace tokens or binary.
-    struct Reader<'a> {
-        fmt: Format,
-        data: &'a [u8],
-        pos: usize,
-    }
-
-    impl Reader<'_> {
-        fn read(&mut self, ty: Ty) -> Result<f64> {
-            if self.fmt == Format::Ascii {
-                while self.pos < self.data.len() && self.data[self.pos].is_ascii_whitespace() {
-                    self.pos += 1;
-                }
-                let start = self.pos;
-                while self.pos < self.data.len() && !self.data[self.pos].is_ascii_whitespace() {
-                    self.pos += 1;
-                }
-                ensure!(self.pos > start, "PLY body ends early");
-                let tok = std::str::from_utf8(&self.data[start..self.pos])?;
-                return tok
-                    .parse::<f64>()
-                    .with_context(|| format!("bad number {tok:?}"));
-            }
-            let n = ty.size();
-            ensure!(self.pos + n <= self.data.len(), "PLY body ends early");
-            let mut b = [0u8; 8];
-            b[..n].copy_from_slice(&self.data[self.pos..self.pos + n]);
-            if self.fmt == Format::Be {
-                b[..n].reverse();
-            }
-            self.pos += n;
-            Ok(match ty {
-                Ty::I8 => b[0] as i8 as f64,
-                Ty::U8 => b[0] as f64,
-                Ty::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
-                Ty::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
-                Ty::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
-                Ty::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
-                Ty::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
-                Ty::F64 => f64::from_le_bytes(b),
-            })
-        }
-    }
-
-    pub(super) fn parse(bytes: &[u8]) -> Result<Mesh> {
-        let end = find(bytes, b"end_header").context("no end_header")?;
-        let mut body = end + b"end_header".len();
-        // The header ends with one line break (\n or \r\n).
-        if bytes.get(body) == Some(&b'\r') {
-            body += 1;
-        }
-        ensure!(bytes.get(body) == Some(&b'\n'), "bad end_header line");
-        body += 1;
-        let header = std::str::from_utf8(&bytes[..end]).context("header is not text")?;
-        let mut lines = header.lines();
-        ensure!(lines.next().map(str::trim) == Some("ply"), "not a PLY file");
-        let mut fmt = None;
-        let mut elems: Vec<Element> = Vec::new();
-        for line in lines {
-            let toks: Vec<&str> = line.split_whitespace().collect();
-            match toks.as_slice() {
-                ["format", f, _] => {
-                    fmt = Some(match *f {
-                        "ascii" => Format::Ascii,
-                        "binary_little_endian" => Format::Le,
-                        "binary_big_endian" => Format::Be,
-                        _ => bail!("unknown PLY format {f}"),
-                    })
-                }
-                ["element", name, n] => elems.push(Element {
-                    name: name.to_string(),
-                    count: n.parse().context("element count")?,
-                    props: Vec::new(),
-                }),
-                ["property", "list", ct, it, name] => elems
-                    .last_mut()
-                    .context("property before element")?
-                    .props
-                    .push(Prop::List(name.to_string(), Ty::parse(ct)?, Ty::parse(it)?)),
-                ["property", ty, name] => elems
-                    .last_mut()
-                    .context("property before element")?
-                    .props
-                    .push(Prop::Scalar(name.to_string(), Ty::parse(ty)?)),
-                _ => {}
-            }
-        }
-        let mut r = Reader {
-            fmt: fmt.context("no format line")?,
-            data: bytes,
-            pos: body,
-        };
-        let mut m = Mesh::default();
-        for el in &elems {
-            let pos_idx: Vec<Option<usize>> = ["x", "y", "z"]
-                .iter()
-                .map(|c| {
-                    el.props
-                        .iter()
-                        .position(|p| matches!(p, Prop::Scalar(n, _) if n == c))
-                })
-                .collect();
-            for _ in 0..el.count {
-                let mut p = [0f32; 3];
-                for (pi, prop) in el.props.iter().enumerate() {
-                    match prop {
-                        Prop::Scalar(_, ty) => {
-                            let x = r.read(*ty)?;
-                            if el.name == "vertex" {
-                                if let Some(k) = pos_idx.iter().position(|&q| q == Some(pi)) {
-                                    p[k] = x as f32;
-                                }
-                            }
-                        }
-                        Prop::List(name, ct, it) => {
-                            let n = r.read(*ct)?;
-                            ensure!((0.0..=1e6).contains(&n), "bad list length {n}");
-                            let mut idx = Vec::with_capacity(n as usize);
-                            for _ in 0..n as usize {
-                                idx.push(r.read(*it)?);
-                            }
-                            let is_face = el.name == "face"
-                                && (name == "vertex_indices" || name == "vertex_index");
-                            if is_face {
-                                for k in 1..idx.len().saturating_sub(1) {
-                                    m.triangles
-                                        .push([idx[0], idx[k], idx[k + 1]].map(|i| i as u32));
-                                }
-                            }
-                        }
-                    }
-                }
-                if el.name == "vertex" {
-                    ensure!(
-                        pos_idx.iter().all(|q| q.is_some()),
-                        "vertex lacks x, y or z"
-                    );
-                    m.vertices.push(p);
-                }
-            }
-        }
-        let nv = m.vertices.len() as u32;
-        ensure!(!m.triangles.is_empty(), "mesh has no faces");
-        ensure!(
-            m.triangles.iter().flatten().all(|&i| i < nv),
-            "face index out of range"
-        );
-        Ok(m)
-    }
-
-    fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
-        hay.windows(needle.len()).position(|w| w == needle)
     }
 }
 

@@ -487,7 +487,8 @@ impl PlyType {
 #[derive(Debug, Clone)]
 enum PlyProp {
     Scalar(String, PlyType),
-    List(PlyType, PlyType),
+    /// Name, count type, item type.
+    List(String, PlyType, PlyType),
 }
 
 #[derive(Debug, Clone)]
@@ -504,6 +505,34 @@ pub fn read_ply(path: &Path) -> Result<Vec<[f32; 3]>, InputError> {
 
 /// Parses PLY bytes (ascii, binary_little_endian or binary_big_endian) into vertex positions.
 pub fn parse_ply(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
+    parse_ply_elements(bytes, false).map(|(v, _)| v)
+}
+
+/// Vertex positions and face index lists of a PLY file.
+pub type PlyMesh = (Vec<[f32; 3]>, Vec<Vec<u32>>);
+
+/// A PLY mesh: vertex positions and the `face` element's index lists (`vertex_indices` or
+/// `vertex_index`), polygons as given. The exporter's mesh loader builds on this.
+pub fn parse_ply_mesh(bytes: &[u8]) -> Result<PlyMesh, String> {
+    parse_ply_elements(bytes, true)
+}
+
+/// Where the reader stores what it keeps: the vertex element's xyz columns and, when faces are
+/// wanted, the face element and its index-list property.
+struct PlyTargets {
+    vertex: usize,
+    xyz: [usize; 3],
+    face: Option<(usize, usize)>,
+}
+
+impl PlyTargets {
+    /// Elements past this one are not read.
+    fn last(&self) -> usize {
+        self.face.map_or(self.vertex, |(f, _)| f.max(self.vertex))
+    }
+}
+
+fn parse_ply_elements(bytes: &[u8], want_faces: bool) -> Result<PlyMesh, String> {
     if !bytes.starts_with(b"ply") {
         return Err("not a PLY file (no `ply` magic)".into());
     }
@@ -547,6 +576,7 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
                         return Err(bad());
                     }
                     el.props.push(PlyProp::List(
+                        t[4].to_string(),
                         PlyType::parse(t[2]).ok_or_else(bad)?,
                         PlyType::parse(t[3]).ok_or_else(bad)?,
                     ));
@@ -575,22 +605,36 @@ pub fn parse_ply(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
             .position(|p| matches!(p, PlyProp::Scalar(n, _) if n == name))
             .ok_or(format!("vertex has no `{name}` property"))
     };
-    let (ix, iy, iz) = (pos("x")?, pos("y")?, pos("z")?);
+    let face = if want_faces {
+        let fi = elements
+            .iter()
+            .position(|e| e.name == "face")
+            .ok_or("no `face` element")?;
+        let pi = elements[fi]
+            .props
+            .iter()
+            .position(|p| matches!(p, PlyProp::List(n, ..) if n == "vertex_indices" || n == "vertex_index"))
+            .ok_or("face has no `vertex_indices` list")?;
+        Some((fi, pi))
+    } else {
+        None
+    };
+    let targets = PlyTargets {
+        vertex: vi,
+        xyz: [pos("x")?, pos("y")?, pos("z")?],
+        face,
+    };
     let data = &bytes[body..];
     match format.as_str() {
-        "ascii" => ply_ascii(data, &elements, vi, [ix, iy, iz]),
-        "binary_little_endian" => ply_binary(data, &elements, vi, [ix, iy, iz], false),
-        "binary_big_endian" => ply_binary(data, &elements, vi, [ix, iy, iz], true),
+        "ascii" => ply_ascii(data, &elements, &targets),
+        "binary_little_endian" => ply_binary(data, &elements, &targets, false),
+        "binary_big_endian" => ply_binary(data, &elements, &targets, true),
         f => Err(format!("unknown PLY format `{f}`")),
     }
 }
 
-fn ply_ascii(
-    data: &[u8],
-    elements: &[PlyElement],
-    vi: usize,
-    xyz: [usize; 3],
-) -> Result<Vec<[f32; 3]>, String> {
+fn ply_ascii(data: &[u8], elements: &[PlyElement], t: &PlyTargets) -> Result<PlyMesh, String> {
+    let (vi, xyz) = (t.vertex, t.xyz);
     let text = std::str::from_utf8(data).map_err(|_| "ascii body is not text")?;
     let mut tokens = text.split_ascii_whitespace();
     let mut next = |what: &str| -> Result<f64, String> {
@@ -601,8 +645,9 @@ fn ply_ascii(
             .map_err(|_| format!("bad number `{t}` in {what}"))
     };
     let mut out = Vec::new();
+    let mut faces = Vec::new();
     for (ei, el) in elements.iter().enumerate() {
-        if ei > vi {
+        if ei > t.last() {
             break;
         }
         if ei == vi {
@@ -611,6 +656,7 @@ fn ply_ascii(
         for r in 0..el.count {
             let mut p = [0f32; 3];
             for (pi, prop) in el.props.iter().enumerate() {
+                let keep_list = t.face == Some((ei, pi));
                 match prop {
                     PlyProp::Scalar(..) => {
                         let v = next(&format!("{} {r}", el.name))?;
@@ -625,8 +671,15 @@ fn ply_ascii(
                         if !(n >= 0.0 && n.fract() == 0.0) {
                             return Err(format!("bad list count {n} in {} {r}", el.name));
                         }
+                        let mut f = Vec::with_capacity(if keep_list { n as usize } else { 0 });
                         for _ in 0..n as usize {
-                            next(&format!("{} {r}", el.name))?;
+                            let i = next(&format!("{} {r}", el.name))?;
+                            if keep_list {
+                                f.push(i as u32);
+                            }
+                        }
+                        if keep_list {
+                            faces.push(f);
                         }
                     }
                 }
@@ -636,21 +689,22 @@ fn ply_ascii(
             }
         }
     }
-    Ok(out)
+    Ok((out, faces))
 }
 
 fn ply_binary(
     data: &[u8],
     elements: &[PlyElement],
-    vi: usize,
-    xyz: [usize; 3],
+    t: &PlyTargets,
     big: bool,
-) -> Result<Vec<[f32; 3]>, String> {
+) -> Result<PlyMesh, String> {
+    let (vi, xyz) = (t.vertex, t.xyz);
     let mut at = 0usize;
     let mut out = Vec::new();
+    let mut faces = Vec::new();
     let trunc = |el: &PlyElement, r: usize| format!("truncated: data ends inside {} {r}", el.name);
     for (ei, el) in elements.iter().enumerate() {
-        if ei > vi {
+        if ei > t.last() {
             break;
         }
         let fixed: Option<usize> = el
@@ -661,7 +715,7 @@ fn ply_binary(
                 PlyProp::List(..) => None,
             })
             .sum();
-        if ei < vi {
+        if ei < vi && t.face.is_none_or(|(f, _)| ei != f) {
             if let Some(sz) = fixed {
                 at = el
                     .count
@@ -698,15 +752,24 @@ fn ply_binary(
                         }
                         at += t.size();
                     }
-                    PlyProp::List(ct, vt) => {
+                    PlyProp::List(_, ct, vt) => {
                         let b = data.get(at..at + ct.size()).ok_or_else(|| trunc(el, r))?;
                         let n = ct.read(b, big);
                         if n < 0.0 {
                             return Err(format!("negative list count in {} {r}", el.name));
                         }
-                        at += ct.size() + n as usize * vt.size();
+                        let start = at + ct.size();
+                        at = start + n as usize * vt.size();
                         if at > data.len() {
                             return Err(trunc(el, r));
+                        }
+                        if t.face == Some((ei, pi)) {
+                            faces.push(
+                                data[start..at]
+                                    .chunks_exact(vt.size())
+                                    .map(|c| vt.read(c, big) as u32)
+                                    .collect(),
+                            );
                         }
                     }
                 }
@@ -716,7 +779,7 @@ fn ply_binary(
             }
         }
     }
-    Ok(out)
+    Ok((out, faces))
 }
 
 #[cfg(test)]
