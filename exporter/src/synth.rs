@@ -654,83 +654,20 @@ fn write_graspnet_scene(
     econ: &EconomicLabels,
     dense_coll: &[Vec<bool>],
 ) -> Result<()> {
-    use crate::graspnet::{self, Camera, GraspNetScene, Meta, ObjectPose};
-    let f64rows = |p: &parry3d::math::Pose| -> [[f64; 4]; 4] {
-        let r = pose_to_rows(p);
-        std::array::from_fn(|i| std::array::from_fn(|j| r[i][j] as f64))
-    };
+    use crate::graspnet::{self, Camera};
     let ids: Vec<u32> = scene.objects.iter().map(|o| o.object as u32).collect();
-    let k = scene.intrinsics;
-    let km = k.matrix();
-    let cam_k: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| km[i][j] as f64));
-    let frames = (0..scene.num_views())
-        .into_par_iter()
-        .map(|v| {
-            let f = scene.frame(set, v, noise);
-            let poses = scene.object_poses_in_camera(v);
-            let label = f
-                .seg
-                .iter()
-                .map(|&s| {
-                    if s == 0 {
-                        0
-                    } else {
-                        (ids[s as usize - 1] + 1) as u8
-                    }
-                })
-                .collect();
-            let annotation = poses
-                .iter()
-                .zip(&ids)
-                .map(|(p, &oid)| {
-                    let q = p.rotation;
-                    ObjectPose {
-                        obj_id: oid,
-                        obj_name: set[oid as usize].name.clone(),
-                        obj_path: set[oid as usize]
-                            .path
-                            .as_ref()
-                            .map(|p| p.display().to_string())
-                            .unwrap_or_default(),
-                        pos: [
-                            p.translation.x as f64,
-                            p.translation.y as f64,
-                            p.translation.z as f64,
-                        ],
-                        quat_wxyz: [q.w as f64, q.x as f64, q.y as f64, q.z as f64],
-                    }
-                })
-                .collect();
-            graspnet::Frame {
-                width: k.width,
-                height: k.height,
-                depth: f.depth_mm,
-                label,
-                meta: Meta {
-                    cls_indexes: ids.iter().map(|i| i + 1).collect(),
-                    poses: poses
-                        .iter()
-                        .map(|p| {
-                            let r = pose_to_rows(p);
-                            [r[0], r[1], r[2]]
-                        })
-                        .collect(),
-                    intrinsic: cam_k,
-                    factor_depth: 1000.0,
-                },
-                annotation,
-            }
-        })
-        .collect();
-    let gs = GraspNetScene {
-        scene_id: id,
-        camera: Camera::Kinect,
-        object_ids: ids.clone(),
-        cam_k,
-        camera_poses: scene.camera_poses_wrt_cam0().iter().map(f64rows).collect(),
-        cam0_wrt_table: f64rows(&scene.cam0_wrt_table()),
-        frames,
-    };
+    let mut gs =
+        crate::scene::layout::to_graspnet_scene(scene, set, id, &ids, Camera::Kinect, noise)?;
+    // Our ids index the run's object list: name the real meshes in the annotations.
+    for a in gs.frames.iter_mut().flat_map(|f| f.annotation.iter_mut()) {
+        let o = &set[a.obj_id as usize];
+        a.obj_name = o.name.clone();
+        a.obj_path = o
+            .path
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+    }
     graspnet::write_scene(root, &gs)?;
     let ed = root.join("economic_grasp_label_300views");
     std::fs::create_dir_all(&ed)?;
