@@ -41,6 +41,7 @@ use crate::labels::{
     dense_index, DenseLabels, SceneCollision, GRASPS_PER_POINT, NUM_ANGLES, NUM_DEPTHS, NUM_VIEWS,
 };
 use crate::mesh::Mesh;
+use crate::scene::rng::Rng;
 use anyhow::{bail, Context, Result};
 use econgrasp_runtime::gripper::{angle_of_class, depth_of_class, eval as egrip, MAX_WIDTH};
 use econgrasp_runtime::views::view_rotation;
@@ -178,23 +179,6 @@ impl Fnv {
     }
 }
 
-/// Deterministic splitmix64 generator (no rand dependency).
-#[derive(Clone)]
-pub struct SplitMix(pub u64);
-impl SplitMix {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn next_f32(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
 /// Grasp points on the surface: area-weighted random samples (8 per spacing² of area), thinned
 /// by dart throwing: a sample is kept when no kept point lies closer than `spacing` (Poisson-disk
 /// like; about 0.7 · area / spacing² points).
@@ -215,15 +199,15 @@ pub fn sample_points(mesh: &Mesh, spacing: f32, seed: u64) -> Vec<[f32; 3]> {
         return Vec::new();
     }
     let n = ((total / (spacing as f64 * spacing as f64)) * 8.0).ceil() as usize;
-    let mut rng = SplitMix(seed ^ 0x5eed_9a5b);
+    let mut rng = Rng::new(seed ^ 0x5eed_9a5b);
     let mut cells: std::collections::HashMap<(i32, i32, i32), Vec<usize>> =
         std::collections::HashMap::new();
     let mut out = Vec::new();
     for _ in 0..n {
-        let r = rng.next_f32() as f64 * total;
+        let r = rng.uniform() as f64 * total;
         let ti = cdf.partition_point(|&c| c < r).min(cdf.len() - 1);
         let t = mesh.triangles[ti];
-        let (mut u, mut w) = (rng.next_f32(), rng.next_f32());
+        let (mut u, mut w) = (rng.uniform(), rng.uniform());
         if u + w > 1.0 {
             u = 1.0 - u;
             w = 1.0 - w;
@@ -928,7 +912,7 @@ mod tests {
     #[test]
     fn lazy_point_matches_dense_rules_on_random_tables() {
         // Random μ/width/collision tables: the lazy pass gives E1's dense answers exactly.
-        let mut rng = SplitMix(7);
+        let mut rng = Rng::new(7);
         for round in 0..4 {
             let mut scores = vec![0f32; GRASPS_PER_POINT];
             let mut widths = vec![0f32; GRASPS_PER_POINT];
@@ -941,7 +925,7 @@ mod tests {
                 } else {
                     mu_of_class(r as usize + 1)
                 };
-                widths[i] = rng.next_f32() * 0.11;
+                widths[i] = rng.uniform() * 0.11;
                 coll[i] = !rng.next_u64().is_multiple_of(p_coll);
             }
             let labels = DenseLabels {

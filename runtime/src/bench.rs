@@ -174,14 +174,8 @@ pub fn head_flops(cfg: &ArchConfig, m: usize) -> Vec<(&'static str, u64)> {
 /// A deterministic tabletop seen from 0.6 m: a 0.6 × 0.6 m table plane with a box, a cylinder and
 /// a sphere standing on it, `n` points with 1 mm noise (camera frame, z forward).
 pub fn synthetic_tabletop(n: usize) -> Vec<[f32; 3]> {
-    let mut s = 0x0DDB_1A5E_5BAD_5EEDu64;
-    let mut rnd = move || {
-        s = s.wrapping_add(0x9E3779B97F4A7C15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-        ((z ^ (z >> 31)) >> 11) as f32 / (1u64 << 53) as f32
-    };
+    let mut rng = crate::rng::SplitMix64::new(0x0DDB_1A5E_5BAD_5EED);
+    let mut rnd = move || rng.unit_f64() as f32;
     let table = 0.65f32;
     (0..n)
         .map(|i| {

@@ -19,9 +19,9 @@
 //!    (against the support plane: they keep the hand clear of the objects' unseen backs and of the
 //!    table) and a mild one for deeper grasps. Best candidate per sample; NMS is left to the user.
 
-use super::protocol::SplitMix;
 use econgrasp_runtime::grasp::Grasp;
 use econgrasp_runtime::gripper::{self, eval as eg};
+use econgrasp_runtime::rng::SplitMix64;
 use econgrasp_runtime::views::rotation_from_approach;
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
@@ -161,7 +161,7 @@ fn support_plane(points: &[V3], seed: u64) -> Option<(V3, f32)> {
     if points.len() < 50 {
         return None;
     }
-    let mut rng = SplitMix(seed);
+    let mut rng = SplitMix64::new(seed);
     let mut pick = || points[(rng.next_u64() % points.len() as u64) as usize];
     let mut best: Option<(V3, f32, usize)> = None;
     for _ in 0..200 {
@@ -217,7 +217,7 @@ impl AntipodalBaseline {
         let mut cand: Vec<u32> = (0..pts.len() as u32)
             .filter(|&i| nrm[i as usize] != V3::zeros() && height(&pts[i as usize]) > 0.008)
             .collect();
-        let mut rng = SplitMix(prm.seed ^ 0xa5a5);
+        let mut rng = SplitMix64::new(prm.seed ^ 0xa5a5);
         for i in (1..cand.len()).rev() {
             cand.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }

@@ -7,6 +7,7 @@ use crate::mesh::Mesh;
 use econgrasp_runtime::grasp::Grasp;
 use econgrasp_runtime::gripper::{self, eval::FRICTION_COEFS};
 use econgrasp_runtime::nms;
+use econgrasp_runtime::rng::SplitMix64;
 use std::collections::HashMap;
 
 /// Width clip to [0, 0.1] (`eval_scene`, in place).
@@ -214,13 +215,13 @@ pub fn sample_surface(mesh: &Mesh, per_m2: f64, seed: u64) -> Vec<[f32; 3]> {
         return mesh.vertices.clone();
     }
     let n = ((total * per_m2) as usize).clamp(2_000, 200_000);
-    let mut rng = SplitMix(seed);
+    let mut rng = SplitMix64::new(seed);
     let mut out = Vec::with_capacity(n);
     for _ in 0..n {
-        let r = rng.unit() * total;
+        let r = rng.unit_f64() * total;
         let ti = cum.partition_point(|&c| c < r).min(cum.len() - 1);
         let t = mesh.triangles[ti];
-        let (mut u, mut w) = (rng.unit(), rng.unit());
+        let (mut u, mut w) = (rng.unit_f64(), rng.unit_f64());
         if u + w > 1.0 {
             u = 1.0 - u;
             w = 1.0 - w;
@@ -230,23 +231,6 @@ pub fn sample_surface(mesh: &Mesh, per_m2: f64, seed: u64) -> Vec<[f32; 3]> {
         out.push([p.x as f32, p.y as f32, p.z as f32]);
     }
     out
-}
-
-/// Small deterministic generator (splitmix64).
-pub(crate) struct SplitMix(pub u64);
-
-impl SplitMix {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 #[cfg(test)]
