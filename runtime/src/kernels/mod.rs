@@ -730,6 +730,22 @@ impl PackedMatrix {
         y: &mut [f32],
         accumulate: bool,
     ) {
+        self.on_pool(rows, |p| {
+            self.matmul_quantized_with(p, x, xq, rows, y, accumulate)
+        })
+    }
+
+    /// [`matmul_quantized`](Self::matmul_quantized) on an explicit pool (`None`: the calling
+    /// thread only).
+    pub fn matmul_quantized_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        xq: &QuantBuf,
+        rows: usize,
+        y: &mut [f32],
+        accumulate: bool,
+    ) {
         let q = xq.rows_for(self);
         if q.is_some() {
             assert!(
@@ -753,13 +769,30 @@ impl PackedMatrix {
             accumulate,
             xq: q,
         };
-        self.on_pool(rows, |p| self.run(p, &ops, rows, true))
+        self.run(pool, &ops, rows, true)
     }
 
     /// [`gather_matmul_scatter_add`](Self::gather_matmul_scatter_add) reading the int8
     /// activations from `xq` when it holds `x`'s rows quantised for this matrix; same results.
     pub fn gather_matmul_scatter_add_quantized(
         &self,
+        x: &[f32],
+        xq: &QuantBuf,
+        in_idx: &[u32],
+        out_idx: &[u32],
+        y: &mut [f32],
+    ) {
+        self.on_pool(in_idx.len(), |p| {
+            self.gather_matmul_scatter_add_quantized_with(p, x, xq, in_idx, out_idx, y)
+        })
+    }
+
+    /// [`gather_matmul_scatter_add_quantized`](Self::gather_matmul_scatter_add_quantized) on an
+    /// explicit pool (`None`: the calling thread only), split like
+    /// [`gather_matmul_scatter_add_with`](Self::gather_matmul_scatter_add_with).
+    pub fn gather_matmul_scatter_add_quantized_with(
+        &self,
+        pool: Option<&ThreadPool>,
         x: &[f32],
         xq: &QuantBuf,
         in_idx: &[u32],
@@ -790,9 +823,7 @@ impl PackedMatrix {
             accumulate: true,
             xq: q,
         };
-        self.on_pool(in_idx.len(), |p| {
-            self.run(p, &ops, in_idx.len(), split_by_rows(p, out_idx))
-        })
+        self.run(pool, &ops, in_idx.len(), split_by_rows(pool, out_idx))
     }
 }
 
