@@ -9,6 +9,14 @@
 //!   picked all distances are 0 and the first usable candidate is repeated, as the kernel does.
 //!
 //! The reference crashes on an empty candidate set; here it returns zero seeds.
+//!
+//! Work is cut by blocks (as bucket-based FPS does): the candidates are put in Morton order and
+//! cut into blocks of [`BLOCK`] points with their bounding box and largest min distance. A new
+//! pick cannot lower any distance of a block whose box is at least that largest distance away
+//! (the lower bound is computed with the same f32 operations as the distances, and rounding is
+//! monotone, so every point's distance is at least the bound): such a block is skipped whole.
+//! The distances, and so the picks, are exactly those of the serial kernel; ties go to the
+//! smallest candidate index as there.
 
 /// Most seeds any preset samples (the paper's 1024).
 pub const MAX_SEEDS: usize = 1024;
@@ -16,31 +24,69 @@ pub const MAX_SEEDS: usize = 1024;
 /// Seed indices into the point array (not into the candidate list).
 pub type Seeds = heapless::Vec<u32, MAX_SEEDS>;
 
+/// Points per block (two AVX-512 vectors).
+const BLOCK: usize = 32;
+/// Blocks are tested 16 at a time: the block arrays are padded to a multiple of this.
+const BLOCK_LANES: usize = 16;
+/// Cells per axis of the Morton order (an 18-bit code, sorted in two 9-bit radix passes):
+/// about 2 cm on a table-top frame, fine enough for compact blocks.
+const CELL_BITS: u32 = 6;
+const DIGIT_BITS: u32 = 9;
+const RADIX: usize = 1 << DIGIT_BITS;
+
 /// Scratch of the sampler, allocated once for `max_points` candidates.
 #[derive(Debug, Clone)]
 pub struct Fps {
-    /// Candidate coordinates, gathered contiguously per axis (so the scan vectorises).
+    cap: usize,
+    /// Candidate coordinates in Morton order, per axis, padded to whole blocks.
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
-    /// Min squared distance of each candidate to the picked set; −1 marks a skipped candidate
-    /// (`|p|² <= 1e-3`): it stays −1 under `min` and never beats the initial best of −1.
-    dist: Vec<f32>,
-    cap: usize,
+    /// Min squared distance of each slot to the picked set; −1 marks a skipped candidate
+    /// (`|p|² <= 1e-3`) or a padding slot: it stays −1 under `min` and never matches a max ≥ 0.
+    d: Vec<f32>,
+    /// Candidate position of each slot (`u32::MAX` for padding).
+    orig: Vec<u32>,
+    /// Per block: bounding box of its usable points (empty: +∞/−∞) and its largest `d`.
+    lo: [Vec<f32>; 3],
+    hi: [Vec<f32>; 3],
+    bmax: Vec<f32>,
+    /// Per block: the portable step's lower bound of the distance to the pick.
+    lb: Vec<f32>,
+    /// Usable candidates in candidate order, gathered once: x, y, z and the candidate
+    /// position (as f32 bits).
+    cand: Vec<[f32; 4]>,
+    /// Skipped candidates' positions, in order (they go after the usable ones).
+    skipped: Vec<u32>,
+    /// Radix sort scratch: Morton codes and ranks, and their second buffers.
+    code: Vec<u32>,
+    code2: Vec<u32>,
+    pos2: Vec<u32>,
+    hist: Vec<u32>,
 }
-
-/// Lanes of the vectorised scan: each lane keeps its own best (first index on ties), reduced at
-/// the end, which picks exactly what the serial scan picks.
-const LANES: usize = 16;
 
 impl Fps {
     pub fn new(max_points: usize) -> Self {
+        let slots = max_points.div_ceil(BLOCK) * BLOCK;
+        let blocks = (slots / BLOCK).div_ceil(BLOCK_LANES) * BLOCK_LANES;
+        let v = |n: usize| Vec::with_capacity(n);
         Fps {
-            x: Vec::with_capacity(max_points),
-            y: Vec::with_capacity(max_points),
-            z: Vec::with_capacity(max_points),
-            dist: Vec::with_capacity(max_points),
             cap: max_points,
+            x: v(slots),
+            y: v(slots),
+            z: v(slots),
+            d: v(slots),
+            orig: Vec::with_capacity(slots),
+            lo: [v(blocks), v(blocks), v(blocks)],
+            hi: [v(blocks), v(blocks), v(blocks)],
+            bmax: v(blocks),
+            lb: vec![0.0; blocks],
+            cand: Vec::with_capacity(max_points),
+            skipped: Vec::with_capacity(max_points),
+            code: Vec::with_capacity(max_points),
+            code2: Vec::with_capacity(max_points),
+            pos2: Vec::with_capacity(max_points),
+            hist: vec![0; 2 * RADIX],
         }
     }
 
@@ -52,110 +98,403 @@ impl Fps {
     /// Samples `min(m, MAX_SEEDS)` seeds among `points[candidates[..]]` into `out` (cleared first).
     /// Candidates beyond the capacity are ignored (the caller subsamples; nothing reallocates).
     pub fn sample(&mut self, points: &[[f32; 3]], candidates: &[u32], m: usize, out: &mut Seeds) {
+        self.sample_on(points, candidates, m, out, Path::detect());
+    }
+
+    fn sample_on(
+        &mut self,
+        points: &[[f32; 3]],
+        candidates: &[u32],
+        m: usize,
+        out: &mut Seeds,
+        path: Path,
+    ) {
         out.clear();
         let n = candidates.len().min(self.capacity());
         if n == 0 || m == 0 {
             return;
         }
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        self.dist.clear();
-        for &i in &candidates[..n] {
-            let [x, y, z] = points[i as usize];
-            self.x.push(x);
-            self.y.push(y);
-            self.z.push(z);
-            let skip = x * x + y * y + z * z <= 1e-3;
-            self.dist.push(if skip { -1.0 } else { 1e10 });
-        }
-
-        let mut old = 0usize;
+        let candidates = &candidates[..n];
+        self.layout(points, candidates);
         // `out` has room for MAX_SEEDS, so the pushes below cannot fail.
         let _ = out.push(candidates[0]);
+        let mut old = 0usize;
         for _ in 1..m.min(MAX_SEEDS) {
-            let c = [self.x[old], self.y[old], self.z[old]];
-            old = scan(&self.x, &self.y, &self.z, &mut self.dist, c);
+            let c = points[candidates[old] as usize];
+            let best = match path {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `Path::detect` chose it because the CPU has the feature.
+                Path::Avx512 => unsafe { self.update_avx512(c) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                Path::Avx2 => unsafe { self.update_avx2(c) },
+                Path::Portable => self.update(c),
+            };
+            old = match path {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                Path::Avx512 => unsafe { self.argmax_avx512(best) },
+                _ => self.argmax(best),
+            };
             let _ = out.push(candidates[old]);
         }
     }
-}
 
-/// One FPS step: updates every min distance with the new pick `c` and returns the index of the
-/// largest (the first on ties; 0 when every candidate is skipped), on the widest vectors the CPU has.
-fn scan(x: &[f32], y: &[f32], z: &[f32], d: &mut [f32], c: [f32; 3]) -> usize {
+    /// Puts the usable candidates in Morton order of their coordinates, then the skipped ones,
+    /// cut into blocks. Skipped and padding slots (distance −1, never updated, never picked)
+    /// copy the coordinates of the last usable slot, so every block's box is a plain min/max
+    /// (a block with no usable slot has a max of −1 and is never reached).
+    fn layout(&mut self, points: &[[f32; 3]], candidates: &[u32]) {
+        let n = candidates.len();
+        // One gather in candidate order: (x, y, z, candidate position) of the usable ones.
+        self.cand.clear();
+        self.cand.resize(n, [0.0; 4]);
+        self.skipped.clear();
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        let mut usable = 0;
+        for (k, &i) in candidates.iter().enumerate() {
+            let p = points[i as usize];
+            if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= 1e-3 {
+                self.skipped.push(k as u32);
+                continue;
+            }
+            for a in 0..3 {
+                lo[a] = if p[a] < lo[a] { p[a] } else { lo[a] };
+                hi[a] = if p[a] > hi[a] { p[a] } else { hi[a] };
+            }
+            self.cand[usable] = [p[0], p[1], p[2], f32::from_bits(k as u32)];
+            usable += 1;
+        }
+        let top = (1i32 << CELL_BITS) - 1;
+        let scale = [0, 1, 2].map(|a| {
+            let s = top as f32 / (hi[a] - lo[a]);
+            if s.is_finite() {
+                s
+            } else {
+                0.0
+            }
+        });
+        self.code.clear();
+        self.code.resize(usable, 0);
+        // `as` saturates (NaN → 0), so any coordinate gives a cell in range.
+        let cell =
+            |v: f32, a: usize| SPREAD[(((v - lo[a]) * scale[a]) as i32).clamp(0, top) as usize];
+        for (c, p) in self.code.iter_mut().zip(&self.cand[..usable]) {
+            *c = cell(p[0], 0) | (cell(p[1], 1) << 1) | (cell(p[2], 2) << 2);
+        }
+        self.radix_sort();
+
+        let slots = n.div_ceil(BLOCK) * BLOCK;
+        let blocks = slots / BLOCK;
+        let padded = blocks.div_ceil(BLOCK_LANES) * BLOCK_LANES;
+        for v in [&mut self.x, &mut self.y, &mut self.z, &mut self.d] {
+            v.clear();
+            v.resize(padded * BLOCK, 0.0);
+        }
+        self.orig.clear();
+        self.orig.resize(padded * BLOCK, u32::MAX);
+        // After the sort `code` holds, per slot, the rank of its candidate among the usable ones.
+        let (x, y, z) = (
+            &mut self.x[..usable],
+            &mut self.y[..usable],
+            &mut self.z[..usable],
+        );
+        let orig = &mut self.orig[..usable];
+        for (s, &r) in self.code.iter().enumerate() {
+            let p = self.cand[r as usize];
+            x[s] = p[0];
+            y[s] = p[1];
+            z[s] = p[2];
+            orig[s] = p[3].to_bits();
+        }
+        let last = if usable > 0 {
+            [self.x[usable - 1], self.y[usable - 1], self.z[usable - 1]]
+        } else {
+            [0.0; 3]
+        };
+        self.x[usable..].fill(last[0]);
+        self.y[usable..].fill(last[1]);
+        self.z[usable..].fill(last[2]);
+        self.d[..usable].fill(1e10);
+        self.d[usable..].fill(-1.0);
+        self.orig[usable..usable + self.skipped.len()].copy_from_slice(&self.skipped);
+
+        for a in 0..3 {
+            self.lo[a].clear();
+            self.hi[a].clear();
+        }
+        self.bmax.clear();
+        for b in 0..padded {
+            let r = b * BLOCK..(b + 1) * BLOCK;
+            for (a, v) in [&self.x, &self.y, &self.z].into_iter().enumerate() {
+                let v = &v[r.clone()];
+                let l = v
+                    .iter()
+                    .fold(f32::INFINITY, |m, &x| if x < m { x } else { m });
+                let h = v
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
+                self.lo[a].push(l);
+                self.hi[a].push(h);
+            }
+            self.bmax.push(if b * BLOCK < usable { 1e10 } else { -1.0 });
+        }
+    }
+
+    /// Sorts the usable candidates by Morton code (stable, two 9-bit passes, both histograms
+    /// from one read) and leaves in `code`, per sorted slot, the candidate's rank (its index
+    /// into `cand`).
+    fn radix_sort(&mut self) {
+        let n = self.code.len();
+        self.code2.clear();
+        self.code2.resize(n, 0);
+        self.pos2.clear();
+        self.pos2.resize(n, 0);
+        let (h0, h1) = self.hist.split_at_mut(RADIX);
+        h0.fill(0);
+        h1.fill(0);
+        let mask = RADIX as u32 - 1;
+        for &c in &self.code {
+            h0[(c & mask) as usize] += 1;
+            h1[((c >> DIGIT_BITS) & mask) as usize] += 1;
+        }
+        for h in [&mut *h0, &mut *h1] {
+            let mut sum = 0;
+            for v in h.iter_mut() {
+                let c = *v;
+                *v = sum;
+                sum += c;
+            }
+        }
+        // Pass 1 by the low digit: (code, rank) into `code2`/`pos2`.
+        for (r, &c) in self.code.iter().enumerate() {
+            let at = &mut h0[(c & mask) as usize];
+            self.code2[*at as usize] = c;
+            self.pos2[*at as usize] = r as u32;
+            *at += 1;
+        }
+        // Pass 2 by the high digit: only the ranks are kept, in `code`.
+        for (&c, &r) in self.code2.iter().zip(&self.pos2) {
+            let at = &mut h1[((c >> DIGIT_BITS) & mask) as usize];
+            self.code[*at as usize] = r;
+            *at += 1;
+        }
+    }
+
+    /// The candidate position of the pick after an update whose largest distance is `best`:
+    /// the smallest position among the slots holding `best` (0 when every candidate is skipped).
+    fn argmax(&self, best: f32) -> usize {
+        if best < 0.0 {
+            return 0;
+        }
+        let mut pick = u32::MAX;
+        for (b, _) in self.bmax.iter().enumerate().filter(|(_, &m)| m == best) {
+            let r = b * BLOCK..(b + 1) * BLOCK;
+            for (&d, &o) in self.d[r.clone()].iter().zip(&self.orig[r]) {
+                if d == best && o < pick {
+                    pick = o;
+                }
+            }
+        }
+        pick as usize
+    }
+
+    /// One FPS step without SIMD intrinsics: lowers the distances to the pick `c` in every
+    /// block it can reach and returns the largest distance left (−1 when every candidate is
+    /// skipped). The box bounds of all blocks are computed first, in a loop that vectorises.
+    #[inline(always)]
+    fn update(&mut self, c: [f32; 3]) -> f32 {
+        let nb = self.bmax.len();
+        let lbv = &mut self.lb[..nb];
+        let ([lx, ly, lz], [hx, hy, hz]) = (&self.lo, &self.hi);
+        let (lx, ly, lz, hx, hy, hz) = (
+            &lx[..nb],
+            &ly[..nb],
+            &lz[..nb],
+            &hx[..nb],
+            &hy[..nb],
+            &hz[..nb],
+        );
+        let gap = |l: f32, h: f32, c: f32| {
+            let (l, h) = (l - c, c - h);
+            let g = if l > h { l } else { h };
+            if g > 0.0 {
+                g
+            } else {
+                0.0
+            }
+        };
+        for (b, lb) in lbv.iter_mut().enumerate() {
+            let (gx, gy, gz) = (
+                gap(lx[b], hx[b], c[0]),
+                gap(ly[b], hy[b], c[1]),
+                gap(lz[b], hz[b], c[2]),
+            );
+            *lb = gx * gx + gy * gy + gz * gz;
+        }
+        let mut best = -1f32;
+        for (b, &lb) in lbv.iter().enumerate() {
+            if lb < self.bmax[b] {
+                let r = b * BLOCK..(b + 1) * BLOCK;
+                let (x, y, z) = (&self.x[r.clone()], &self.y[r.clone()], &self.z[r.clone()]);
+                let d = &mut self.d[r];
+                let mut m = [-1f32; 16];
+                for k0 in (0..BLOCK).step_by(16) {
+                    for (l, ml) in m.iter_mut().enumerate() {
+                        let k = k0 + l;
+                        let (dx, dy, dz) = (x[k] - c[0], y[k] - c[1], z[k] - c[2]);
+                        let dk = dx * dx + dy * dy + dz * dz;
+                        let d2 = if dk < d[k] { dk } else { d[k] };
+                        d[k] = d2;
+                        *ml = if d2 > *ml { d2 } else { *ml };
+                    }
+                }
+                self.bmax[b] = m.iter().fold(-1f32, |a, &v| if v > a { v } else { a });
+            }
+            best = if self.bmax[b] > best {
+                self.bmax[b]
+            } else {
+                best
+            };
+        }
+        best
+    }
+
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { scan_avx512(x, y, z, d, c) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { scan_avx2(x, y, z, d, c) };
-        }
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn update_avx2(&mut self, c: [f32; 3]) -> f32 {
+        // The portable step compiled for AVX2 (no FMA contraction happens without `mul_add`).
+        self.update(c)
     }
-    scan_body(x, y, z, d, c)
+
+    /// [`update`](Self::update) on AVX-512: 16 blocks' boxes tested at once, a block's 32
+    /// points in two vectors.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn update_avx512(&mut self, c: [f32; 3]) -> f32 {
+        use std::arch::x86_64::*;
+        let (cx, cy, cz) = (
+            _mm512_set1_ps(c[0]),
+            _mm512_set1_ps(c[1]),
+            _mm512_set1_ps(c[2]),
+        );
+        let zero = _mm512_setzero_ps();
+        let nb = self.bmax.len();
+        debug_assert!(nb.is_multiple_of(BLOCK_LANES) && self.d.len() >= nb * BLOCK);
+        let (xp, yp, zp, dp) = (
+            self.x.as_ptr(),
+            self.y.as_ptr(),
+            self.z.as_ptr(),
+            self.d.as_mut_ptr(),
+        );
+        let bp = self.bmax.as_mut_ptr();
+        let mut best = _mm512_set1_ps(-1.0);
+        let gap = |lo: *const f32, hi: *const f32, c: __m512| {
+            let l = _mm512_sub_ps(_mm512_loadu_ps(lo), c);
+            let h = _mm512_sub_ps(c, _mm512_loadu_ps(hi));
+            _mm512_max_ps(_mm512_max_ps(l, h), zero)
+        };
+        let mut b0 = 0;
+        while b0 < nb {
+            let gx = gap(self.lo[0].as_ptr().add(b0), self.hi[0].as_ptr().add(b0), cx);
+            let gy = gap(self.lo[1].as_ptr().add(b0), self.hi[1].as_ptr().add(b0), cy);
+            let gz = gap(self.lo[2].as_ptr().add(b0), self.hi[2].as_ptr().add(b0), cz);
+            let lb = _mm512_add_ps(
+                _mm512_add_ps(_mm512_mul_ps(gx, gx), _mm512_mul_ps(gy, gy)),
+                _mm512_mul_ps(gz, gz),
+            );
+            let mut reach = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(lb, _mm512_loadu_ps(bp.add(b0)));
+            while reach != 0 {
+                let b = b0 + reach.trailing_zeros() as usize;
+                reach &= reach - 1;
+                let mut m = _mm512_set1_ps(-1.0);
+                for s in (b * BLOCK..(b + 1) * BLOCK).step_by(16) {
+                    let dx = _mm512_sub_ps(_mm512_loadu_ps(xp.add(s)), cx);
+                    let dy = _mm512_sub_ps(_mm512_loadu_ps(yp.add(s)), cy);
+                    let dz = _mm512_sub_ps(_mm512_loadu_ps(zp.add(s)), cz);
+                    let dk = _mm512_add_ps(
+                        _mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)),
+                        _mm512_mul_ps(dz, dz),
+                    );
+                    // min_ps(a, b) is `a < b ? a : b`, the kernel's `min`.
+                    let d2 = _mm512_min_ps(dk, _mm512_loadu_ps(dp.add(s)));
+                    _mm512_storeu_ps(dp.add(s), d2);
+                    m = _mm512_max_ps(m, d2);
+                }
+                *bp.add(b) = _mm512_reduce_max_ps(m);
+            }
+            best = _mm512_max_ps(best, _mm512_loadu_ps(bp.add(b0)));
+            b0 += BLOCK_LANES;
+        }
+        _mm512_reduce_max_ps(best)
+    }
+
+    /// [`argmax`](Self::argmax) on AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn argmax_avx512(&self, best: f32) -> usize {
+        use std::arch::x86_64::*;
+        if best < 0.0 {
+            return 0;
+        }
+        let bv = _mm512_set1_ps(best);
+        let (bp, dp) = (self.bmax.as_ptr(), self.d.as_ptr());
+        let mut pick = u32::MAX;
+        for b0 in (0..self.bmax.len()).step_by(BLOCK_LANES) {
+            let mut hit = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_loadu_ps(bp.add(b0)), bv);
+            while hit != 0 {
+                let b = b0 + hit.trailing_zeros() as usize;
+                hit &= hit - 1;
+                for s in (b * BLOCK..(b + 1) * BLOCK).step_by(16) {
+                    let mut eq = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_loadu_ps(dp.add(s)), bv);
+                    while eq != 0 {
+                        pick = pick.min(self.orig[s + eq.trailing_zeros() as usize]);
+                        eq &= eq - 1;
+                    }
+                }
+            }
+        }
+        pick as usize
+    }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn scan_avx512(x: &[f32], y: &[f32], z: &[f32], d: &mut [f32], c: [f32; 3]) -> usize {
-    scan_body(x, y, z, d, c)
+/// `SPREAD[v]`: the bits of a cell index moved to every third bit (Morton interleave).
+const SPREAD: [u32; 1 << CELL_BITS] = {
+    let mut t = [0u32; 1 << CELL_BITS];
+    let mut v = 0;
+    while v < t.len() {
+        let mut b = 0;
+        while b < CELL_BITS {
+            t[v] |= ((v as u32 >> b) & 1) << (3 * b);
+            b += 1;
+        }
+        v += 1;
+    }
+    t
+};
+
+/// The widest update step the CPU runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Path {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Portable,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn scan_avx2(x: &[f32], y: &[f32], z: &[f32], d: &mut [f32], c: [f32; 3]) -> usize {
-    scan_body(x, y, z, d, c)
-}
-
-/// The scan in `LANES` independent lanes (no FMA contraction: the distances are bit-identical
-/// to `dx² + dy² + dz²` evaluated serially).
-#[inline(always)]
-fn scan_body(x: &[f32], y: &[f32], z: &[f32], d: &mut [f32], c: [f32; 3]) -> usize {
-    let n = d.len();
-    let (x, y, z) = (&x[..n], &y[..n], &z[..n]);
-    let mut best = [-1f32; LANES];
-    let mut besti = [0u32; LANES];
-    let full = n / LANES * LANES;
-    let mut k0 = 0;
-    while k0 < full {
-        let (xc, yc, zc) = (&x[k0..k0 + LANES], &y[k0..k0 + LANES], &z[k0..k0 + LANES]);
-        let dc = &mut d[k0..k0 + LANES];
-        for l in 0..LANES {
-            let (dx, dy, dz) = (xc[l] - c[0], yc[l] - c[1], zc[l] - c[2]);
-            let dk = dx * dx + dy * dy + dz * dz;
-            let d2 = if dk < dc[l] { dk } else { dc[l] };
-            dc[l] = d2;
-            let better = d2 > best[l];
-            best[l] = if better { d2 } else { best[l] };
-            besti[l] = if better { (k0 + l) as u32 } else { besti[l] };
+impl Path {
+    fn detect() -> Path {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                return Path::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Path::Avx2;
+            }
         }
-        k0 += LANES;
-    }
-    for k in full..n {
-        let l = k - full;
-        let (dx, dy, dz) = (x[k] - c[0], y[k] - c[1], z[k] - c[2]);
-        let dk = dx * dx + dy * dy + dz * dz;
-        let d2 = if dk < d[k] { dk } else { d[k] };
-        d[k] = d2;
-        if d2 > best[l] {
-            best[l] = d2;
-            besti[l] = k as u32;
-        }
-    }
-    let (mut b, mut bi) = (-1f32, u32::MAX);
-    for l in 0..LANES {
-        if best[l] > b || (best[l] == b && besti[l] < bi) {
-            b = best[l];
-            bi = besti[l];
-        }
-    }
-    if b < 0.0 {
-        0
-    } else {
-        bi as usize
+        Path::Portable
     }
 }
 
@@ -269,6 +608,101 @@ mod tests {
                 serial(&pts, &cand, m.min(MAX_SEEDS)).as_slice(),
                 "n={n}"
             );
+        }
+    }
+
+    /// Every update path (blocked, pruned) against the serial kernel on 3-D clouds with
+    /// duplicates (exact ties), points at the origin, candidate subsets and partial blocks.
+    #[test]
+    fn every_path_matches_the_serial_kernel_on_3d_clouds() {
+        let mut paths = vec![Path::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                paths.push(Path::Avx2);
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                paths.push(Path::Avx512);
+            }
+        }
+        let mut f = Fps::new(6000);
+        for (n, m, seed) in [
+            (6000usize, 1024usize, 7u64),
+            (517, 300, 8),
+            (33, 50, 9),
+            (1, 4, 10),
+        ] {
+            let u = crate::golden::uniform(seed, n * 3);
+            let mut pts: Vec<[f32; 3]> = u
+                .chunks_exact(3)
+                .map(|c| {
+                    // A tilted plane with a bump, like a table with objects.
+                    let (x, y) = (0.3 * c[0] as f32, 0.3 * c[1] as f32);
+                    let z = 0.6
+                        + 0.1 * x
+                        + if x * x + y * y < 0.01 {
+                            0.05 * c[2] as f32
+                        } else {
+                            0.0
+                        };
+                    [x, y, z]
+                })
+                .collect();
+            for i in (0..n).step_by(11) {
+                pts[i] = pts[(i * 7) % n];
+            }
+            for i in (3..n).step_by(97) {
+                pts[i] = [0.0, 0.0, 0.01];
+            }
+            let cand: Vec<u32> = (0..n as u32).filter(|i| i % 5 != 2 || n < 40).collect();
+            let want = serial(&pts, &cand, m.min(MAX_SEEDS));
+            for &path in &paths {
+                let mut out = Seeds::new();
+                f.sample_on(&pts, &cand, m, &mut out, path);
+                assert_eq!(out.as_slice(), want.as_slice(), "n={n} {path:?}");
+            }
+        }
+    }
+
+    /// Timing of the layout and the picks on the example frame (`--ignored`, prints only).
+    #[test]
+    #[ignore]
+    fn time_on_the_example_frame() {
+        let shared = std::env::var("ECONGRASP_SHARED")
+            .unwrap_or(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").into());
+        let d = std::path::Path::new(&shared).join("data/graspnet_example/depth.png");
+        if !d.exists() {
+            eprintln!("skipped: {} not found", d.display());
+            return;
+        }
+        let params = crate::input::DepthParams {
+            intrinsics: "631.54864502,631.20751953,638.43517329,366.49904066"
+                .parse()
+                .unwrap(),
+            depth_scale: 1000.0,
+            mask: Some(d.with_file_name("workspace_mask.png")),
+        };
+        let all = crate::input::read_points(&d, Some(&params)).unwrap();
+        for (n, m) in [(20000usize, 1024usize), (10000, 256)] {
+            let step = all.len() / n;
+            let pts: Vec<[f32; 3]> = (0..n).map(|i| all[(i * 7919 % n) * step]).collect();
+            let cand: Vec<u32> = (0..n as u32).collect();
+            let mut f = Fps::new(n);
+            let mut out = Seeds::new();
+            let ns = || crate::cpu_time::thread_ns().unwrap_or(0);
+            let t0 = ns();
+            for _ in 0..10 {
+                f.layout(&pts, &cand);
+            }
+            eprint!("n={n} m={m} cpu µs: layout {}", (ns() - t0) / 10_000);
+            for path in [Path::Portable, Path::detect()] {
+                let t0 = ns();
+                for _ in 0..10 {
+                    f.sample_on(&pts, &cand, m, &mut out, path);
+                }
+                eprint!(", {path:?} {}", (ns() - t0) / 10_000);
+            }
+            eprintln!();
         }
     }
 
