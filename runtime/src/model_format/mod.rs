@@ -46,9 +46,11 @@
 //!
 //! # Loading
 //!
-//! [`Model::load`] reads the file once into an 8-byte aligned buffer and validates everything
-//! (header, version, config, every tensor's presence, dtype, shape and values) before returning;
-//! nothing is computed from a file that was not fully checked. Errors name the tensor and the
+//! [`Model::load`] reads the file once, a piece at a time, and validates everything (header,
+//! version, config, every tensor's presence, dtype, shape and values) before returning; nothing
+//! is computed from a file that was not fully checked. The file stays open but not in memory:
+//! each layer is read again (and its values checked again) when the network is built from it,
+//! so loading never holds the file's bytes next to the packed weights. Errors name the tensor and the
 //! reason ([`FormatError::Tensor`]) or say what is wrong with the file as a whole
 //! ([`FormatError::Invalid`]): empty, truncated, not safetensors, unknown version, bad config.
 
@@ -60,7 +62,10 @@ use crate::kernels::Weights;
 use safetensors::Dtype;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::path::Path;
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 /// The only format version this runtime reads and writes.
 pub const FORMAT_VERSION: u32 = 1;
@@ -250,21 +255,32 @@ pub fn validate_arch(c: &ArchConfig) -> Result<(), FormatError> {
     Ok(())
 }
 
-/// Where one tensor's bytes are inside the model buffer.
+/// Where one tensor's bytes are in the file.
 #[derive(Debug, Clone)]
 struct TensorEntry {
     dtype: Dtype,
     shape: Vec<usize>,
-    /// Byte range in the whole file buffer.
+    /// Byte range in the whole file.
     start: usize,
     end: usize,
 }
 
-/// A loaded, validated model file. Holds the file's bytes (one 8-aligned allocation) and the
-/// location of every tensor; [`WeightSource::layer`] decodes a layer on request.
+/// Where a model's tensor bytes come from.
+enum Storage {
+    /// A model validated from memory ([`Model::from_bytes`]): the bytes, held.
+    Memory(Vec<u8>),
+    /// A model file ([`Model::load`]): read again, tensor by tensor, when a layer is asked for,
+    /// so a process never holds the whole file next to the packed weights built from it.
+    File { file: Mutex<File>, path: PathBuf },
+}
+
+/// A loaded, validated model file: the config and the location of every tensor;
+/// [`WeightSource::layer`] reads and decodes a layer on request (from the file for
+/// [`Model::load`], which keeps it open but not in memory; from the held bytes for
+/// [`Model::from_bytes`]).
 pub struct Model {
     header: ModelHeader,
-    buf: Vec<u64>,
+    data: Storage,
     len: usize,
     tensors: HashMap<String, TensorEntry>,
 }
@@ -279,39 +295,69 @@ impl std::fmt::Debug for Model {
     }
 }
 
-/// Reads the whole file into an 8-byte aligned buffer (one allocation).
-fn read_aligned(path: &Path) -> Result<(Vec<u64>, usize), FormatError> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path)
-        .map_err(|e| invalid(format!("cannot open {}: {e}", path.display())))?;
-    let len = f
-        .metadata()
-        .map_err(|e| invalid(format!("cannot stat {}: {e}", path.display())))?
-        .len() as usize;
-    let mut buf = vec![0u64; len.div_ceil(8)];
-    f.read_exact(&mut bytes_of_mut(&mut buf)[..len])
-        .map_err(|e| invalid(format!("cannot read {}: {e}", path.display())))?;
-    Ok((buf, len))
+/// Bytes read at a time when a file's tensors are validated (a multiple of 4: f32 values never
+/// straddle two reads).
+const READ_CHUNK: usize = 1 << 20;
+
+/// The largest header safetensors accepts (its `MAX_HEADER_SIZE`).
+const MAX_HEADER_SIZE: usize = 100_000_000;
+
+/// What a tensor's values must satisfy.
+#[derive(Debug, Clone, Copy)]
+enum Values {
+    /// F32, every value finite.
+    Finite,
+    /// F32 per-channel scales, finite and > 0.
+    Scale,
+    /// I8 in ±127.
+    Int8,
 }
 
-fn bytes_of(buf: &[u64]) -> &[u8] {
-    // SAFETY: any u64 buffer is a valid u8 buffer of 8× the length; u8 has alignment 1.
-    unsafe { std::slice::from_raw_parts(buf.as_ptr() as *const u8, buf.len() * 8) }
+/// Checks `b`, the part of tensor `name` that starts at element `first`.
+fn check_values(name: &str, kind: Values, first: usize, b: &[u8]) -> Result<(), FormatError> {
+    match kind {
+        Values::Int8 => {
+            if let Some(bad) = b.iter().find(|&&v| v as i8 == i8::MIN) {
+                return Err(tensor_err(
+                    name,
+                    format!("int8 value {} outside the symmetric range ±127", *bad as i8),
+                ));
+            }
+        }
+        Values::Finite => {
+            if let Some((i, v)) = f32s(b).enumerate().find(|(_, v)| !v.is_finite()) {
+                let i = first + i;
+                return Err(tensor_err(name, format!("value [{i}] = {v} is not finite")));
+            }
+        }
+        Values::Scale => {
+            if let Some((i, v)) = f32s(b)
+                .enumerate()
+                .find(|(_, v)| !(v.is_finite() && *v > 0.0))
+            {
+                let i = first + i;
+                return Err(tensor_err(
+                    name,
+                    format!("scale [{i}] = {v} (must be finite and > 0)"),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
-fn bytes_of_mut(buf: &mut [u64]) -> &mut [u8] {
-    // SAFETY: as above; every byte pattern is a valid u64.
-    unsafe { std::slice::from_raw_parts_mut(buf.as_mut_ptr() as *mut u8, buf.len() * 8) }
-}
-
-/// Turns a safetensors parse failure into a message that says what is wrong with the file.
-fn describe_parse_error(bytes: &[u8], e: safetensors::SafeTensorError) -> FormatError {
+/// Turns a safetensors header failure into a message that says what is wrong with the file:
+/// `len` bytes in all, header length field `n`, `header` the header bytes when they were read.
+fn describe_parse_error(
+    len: usize,
+    n: u64,
+    header: Option<&[u8]>,
+    e: safetensors::SafeTensorError,
+) -> FormatError {
     use safetensors::SafeTensorError as E;
-    let len = bytes.len();
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap());
     match e {
         E::HeaderTooLarge | E::InvalidHeaderLength => {
-            if n > (len as u64).saturating_sub(8) && n <= 100_000_000 {
+            if n > (len as u64).saturating_sub(8) && n <= MAX_HEADER_SIZE as u64 {
                 invalid(format!(
                     "truncated file: the header declares {n} bytes but only {} follow",
                     len - 8
@@ -327,8 +373,8 @@ fn describe_parse_error(bytes: &[u8], e: safetensors::SafeTensorError) -> Format
         ),
         E::MetadataIncompleteBuffer => {
             // Find how many bytes the header says the tensors need.
-            let need = std::str::from_utf8(&bytes[8..8 + n as usize])
-                .ok()
+            let need = header
+                .and_then(|h| std::str::from_utf8(h).ok())
                 .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
                 .and_then(|v| {
                     v.as_object().map(|o| {
@@ -354,37 +400,111 @@ fn describe_parse_error(bytes: &[u8], e: safetensors::SafeTensorError) -> Format
     }
 }
 
+/// The safetensors header as its reader parses it (`HashMetadata`, private there).
+#[derive(Deserialize)]
+struct RawHeader {
+    #[serde(rename = "__metadata__")]
+    metadata: Option<HashMap<String, String>>,
+    #[serde(flatten)]
+    tensors: HashMap<String, safetensors::tensor::TensorInfo>,
+}
+
+/// The header length `n` of a file of `len ≥ 8` bytes that starts with `first8`: the checks of
+/// `SafeTensors::read_metadata` that need only the length.
+fn header_size(len: usize, first8: [u8; 8]) -> Result<usize, FormatError> {
+    use safetensors::SafeTensorError as E;
+    let n64 = u64::from_le_bytes(first8);
+    let fail = |e| describe_parse_error(len, n64, None, e);
+    let n: usize = n64.try_into().map_err(|_| fail(E::HeaderTooLarge))?;
+    if n > MAX_HEADER_SIZE {
+        return Err(fail(E::HeaderTooLarge));
+    }
+    match n.checked_add(8) {
+        Some(stop) if stop <= len => Ok(n),
+        _ => Err(fail(E::InvalidHeaderLength)),
+    }
+}
+
+/// The rest of `SafeTensors::read_metadata` on the `n` header bytes of a `len`-byte file: valid
+/// JSON, contiguous offsets, sizes matching the shapes, and data filling the file exactly.
+fn parse_metadata(
+    len: usize,
+    n: usize,
+    header: &[u8],
+) -> Result<safetensors::tensor::Metadata, FormatError> {
+    use safetensors::SafeTensorError as E;
+    let fail = |e| describe_parse_error(len, n as u64, Some(header), e);
+    let s = std::str::from_utf8(header).map_err(|e| fail(E::InvalidHeader(e)))?;
+    let raw: RawHeader =
+        serde_json::from_str(s).map_err(|e| fail(E::InvalidHeaderDeserialization(e)))?;
+    let mut tensors: Vec<_> = raw.tensors.into_iter().collect();
+    tensors.sort_by_key(|(_, t)| t.data_offsets);
+    let meta = safetensors::tensor::Metadata::new(raw.metadata, tensors).map_err(fail)?;
+    if meta.data_len() + 8 + n != len {
+        return Err(fail(E::MetadataIncompleteBuffer));
+    }
+    Ok(meta)
+}
+
+/// The refusals of files too short to hold the header length.
+fn check_length(len: usize) -> Result<(), FormatError> {
+    if len == 0 {
+        return Err(invalid("empty file (0 bytes): not a model"));
+    }
+    if len < 8 {
+        return Err(invalid(format!(
+            "file too short ({len} bytes) for a safetensors header"
+        )));
+    }
+    Ok(())
+}
+
 impl Model {
-    /// Reads and validates a model file.
+    /// Reads and validates a model file. The file is read once, a piece at a time, to check
+    /// everything; it stays open, and each layer is read again when it is asked for (and its
+    /// values checked again), so the whole file is never held in memory.
     pub fn load(path: &Path) -> Result<Model, FormatError> {
-        let (buf, len) = read_aligned(path)?;
-        Self::from_aligned(buf, len).map_err(|e| match e {
+        let with_path = |e: FormatError| match e {
             FormatError::Invalid(m) => invalid(format!("{}: {m}", path.display())),
             t => t,
-        })
+        };
+        let io = |what: &str, e: std::io::Error| {
+            invalid(format!("cannot {what} {}: {e}", path.display()))
+        };
+        let mut file = File::open(path).map_err(|e| io("open", e))?;
+        let len = file.metadata().map_err(|e| io("stat", e))?.len() as usize;
+        check_length(len).map_err(with_path)?;
+        let mut first8 = [0u8; 8];
+        file.read_exact(&mut first8).map_err(|e| io("read", e))?;
+        let n = header_size(len, first8).map_err(with_path)?;
+        let mut header = vec![0u8; n];
+        file.read_exact(&mut header).map_err(|e| io("read", e))?;
+        let meta = parse_metadata(len, n, &header).map_err(with_path)?;
+        drop(header);
+        let data = Storage::File {
+            file: Mutex::new(file),
+            path: path.to_path_buf(),
+        };
+        Self::from_metadata(meta, n, len, data).map_err(with_path)
     }
 
-    /// Validates a model held in memory (copied once into an aligned buffer).
+    /// Validates a model held in memory (copied once).
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, FormatError> {
-        let mut buf = vec![0u64; bytes.len().div_ceil(8)];
-        bytes_of_mut(&mut buf)[..bytes.len()].copy_from_slice(bytes);
-        Self::from_aligned(buf, bytes.len())
+        let len = bytes.len();
+        check_length(len)?;
+        let n = header_size(len, bytes[..8].try_into().expect("8 bytes"))?;
+        let meta = parse_metadata(len, n, &bytes[8..8 + n])?;
+        Self::from_metadata(meta, n, len, Storage::Memory(bytes.to_vec()))
     }
 
-    fn from_aligned(buf: Vec<u64>, len: usize) -> Result<Model, FormatError> {
-        let bytes = &bytes_of(&buf)[..len];
-        if len == 0 {
-            return Err(invalid("empty file (0 bytes): not a model"));
-        }
-        if len < 8 {
-            return Err(invalid(format!(
-                "file too short ({len} bytes) for a safetensors header"
-            )));
-        }
-        let (n, meta) = safetensors::SafeTensors::read_metadata(bytes)
-            .map_err(|e| describe_parse_error(bytes, e))?;
+    /// Checks the config and every tensor of a parsed header (`n` bytes) of a `len`-byte model.
+    fn from_metadata(
+        meta: safetensors::tensor::Metadata,
+        n: usize,
+        len: usize,
+        data: Storage,
+    ) -> Result<Model, FormatError> {
         let data_start = 8 + n;
-
         let header = parse_header(meta.metadata())?;
         validate_arch(&header.arch)?;
 
@@ -402,7 +522,7 @@ impl Model {
         }
         let model = Model {
             header,
-            buf,
+            data,
             len,
             tensors,
         };
@@ -414,37 +534,26 @@ impl Model {
     fn validate_tensors(&self) -> Result<(), FormatError> {
         let int8 = self.header.quantization == Quantization::Int8PerChannel;
         let mut expected = std::collections::HashSet::new();
+        let mut buf = Vec::new();
         for spec in layers(&self.header.arch) {
             let wname = format!("{}.weight", spec.name);
             let wshape = spec.weight_shape();
             if int8 && spec.quantizable() {
                 let w = self.entry(&wname, Dtype::I8, &wshape)?;
-                if let Some(bad) = self.bytes(w).iter().find(|&&b| b as i8 == i8::MIN) {
-                    return Err(tensor_err(
-                        &wname,
-                        format!("int8 value {} outside the symmetric range ±127", *bad as i8),
-                    ));
-                }
+                self.check_tensor(&wname, w, Values::Int8, &mut buf)?;
                 let sname = format!("{}.weight_scale", spec.name);
                 let s = self.entry(&sname, Dtype::F32, &[spec.cout])?;
-                for (i, v) in f32s(self.bytes(s)).enumerate() {
-                    if !(v.is_finite() && v > 0.0) {
-                        return Err(tensor_err(
-                            &sname,
-                            format!("scale [{i}] = {v} (must be finite and > 0)"),
-                        ));
-                    }
-                }
+                self.check_tensor(&sname, s, Values::Scale, &mut buf)?;
                 expected.insert(wname);
                 expected.insert(sname);
             } else {
                 let w = self.entry(&wname, Dtype::F32, &wshape)?;
-                self.check_finite(&wname, w)?;
+                self.check_tensor(&wname, w, Values::Finite, &mut buf)?;
                 expected.insert(wname);
             }
             let bname = format!("{}.bias", spec.name);
             let b = self.entry(&bname, Dtype::F32, &[spec.cout])?;
-            self.check_finite(&bname, b)?;
+            self.check_tensor(&bname, b, Values::Finite, &mut buf)?;
             expected.insert(bname);
         }
         if self.tensors.len() != expected.len() {
@@ -495,18 +604,94 @@ impl Model {
         Ok(e)
     }
 
-    fn check_finite(&self, name: &str, e: &TensorEntry) -> Result<(), FormatError> {
-        if let Some((i, v)) = f32s(self.bytes(e))
-            .enumerate()
-            .find(|(_, v)| !v.is_finite())
-        {
-            return Err(tensor_err(name, format!("value [{i}] = {v} is not finite")));
+    /// Checks every value of tensor `name` (read `READ_CHUNK` bytes at a time from a file).
+    fn check_tensor(
+        &self,
+        name: &str,
+        e: &TensorEntry,
+        kind: Values,
+        buf: &mut Vec<u8>,
+    ) -> Result<(), FormatError> {
+        let size = match kind {
+            Values::Int8 => 1,
+            Values::Finite | Values::Scale => 4,
+        };
+        let mut at = e.start;
+        while at < e.end {
+            let to = e.end.min(at + READ_CHUNK);
+            let b = self.read(name, at, to, buf)?;
+            check_values(name, kind, (at - e.start) / size, b)?;
+            at = to;
         }
         Ok(())
     }
 
-    fn bytes(&self, e: &TensorEntry) -> &[u8] {
-        &bytes_of(&self.buf)[e.start..e.end]
+    /// Bytes `start..end` of the file: borrowed from the held bytes, or read into `buf`.
+    fn read<'a>(
+        &'a self,
+        name: &str,
+        start: usize,
+        end: usize,
+        buf: &'a mut Vec<u8>,
+    ) -> Result<&'a [u8], FormatError> {
+        use std::io::{Seek, SeekFrom};
+        match &self.data {
+            Storage::Memory(b) => Ok(&b[start..end]),
+            Storage::File { file, path } => {
+                let io = |e: std::io::Error| {
+                    tensor_err(name, format!("cannot read {}: {e}", path.display()))
+                };
+                let mut f = file.lock().unwrap_or_else(|p| p.into_inner());
+                let now = f.metadata().map_err(io)?.len();
+                if now != self.len as u64 {
+                    return Err(tensor_err(
+                        name,
+                        format!(
+                            "{} changed since it was loaded ({} bytes, now {now})",
+                            path.display(),
+                            self.len
+                        ),
+                    ));
+                }
+                buf.clear();
+                buf.resize(end - start, 0);
+                f.seek(SeekFrom::Start(start as u64)).map_err(io)?;
+                f.read_exact(buf).map_err(io)?;
+                Ok(&buf[..])
+            }
+        }
+    }
+
+    /// A whole tensor's bytes; values checked again when they come from the file (it may have
+    /// changed since it was validated).
+    fn tensor_bytes<'a>(
+        &'a self,
+        name: &str,
+        e: &TensorEntry,
+        kind: Values,
+        buf: &'a mut Vec<u8>,
+    ) -> Result<&'a [u8], FormatError> {
+        let b = self.read(name, e.start, e.end, buf)?;
+        if matches!(self.data, Storage::File { .. }) {
+            check_values(name, kind, 0, b)?;
+        }
+        Ok(b)
+    }
+
+    /// An F32 tensor's values.
+    fn read_f32(&self, name: &str, kind: Values) -> Result<Vec<f32>, FormatError> {
+        let e = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| tensor_err(name, "missing"))?;
+        if e.dtype != Dtype::F32 {
+            return Err(tensor_err(
+                name,
+                format!("dtype {:?}, expected F32", e.dtype),
+            ));
+        }
+        let mut buf = Vec::new();
+        Ok(f32s(self.tensor_bytes(name, e, kind, &mut buf)?).collect())
     }
 
     /// The architecture of this model.
@@ -560,10 +745,14 @@ impl Model {
         m.into_iter().collect()
     }
 
-    /// One tensor's f32 values (for tools and tests), `None` if absent or not F32.
+    /// One tensor's f32 values (for tools and tests), `None` if absent, not F32, or no longer
+    /// readable from the file.
     pub fn tensor_f32(&self, name: &str) -> Option<Vec<f32>> {
-        let e = self.tensors.get(name)?;
-        (e.dtype == Dtype::F32).then(|| f32s(self.bytes(e)).collect())
+        let kind = match name.ends_with(".weight_scale") {
+            true => Values::Scale,
+            false => Values::Finite,
+        };
+        self.read_f32(name, kind).ok()
     }
 
     fn spec_matches(&self, spec: &LayerSpec) -> Result<(), FormatError> {
@@ -592,26 +781,27 @@ impl Model {
         self.spec_matches(spec)?;
         let wname = format!("{}.weight", spec.name);
         let we = &self.tensors[&wname];
+        let mut buf = Vec::new();
         let w = match we.dtype {
-            Dtype::F32 => Weights::F32(f32s(self.bytes(we)).collect()),
+            Dtype::F32 => Weights::F32(
+                f32s(self.tensor_bytes(&wname, we, Values::Finite, &mut buf)?).collect(),
+            ),
             Dtype::I8 => {
-                let q = self.bytes(we).iter().map(|&b| b as i8).collect();
+                let q = self
+                    .tensor_bytes(&wname, we, Values::Int8, &mut buf)?
+                    .iter()
+                    .map(|&b| b as i8)
+                    .collect();
                 let sname = format!("{}.weight_scale", spec.name);
-                let se = self
-                    .tensors
-                    .get(&sname)
-                    .ok_or_else(|| tensor_err(&sname, "missing"))?;
                 Weights::I8 {
                     q,
-                    scale: f32s(self.bytes(se)).collect(),
+                    scale: self.read_f32(&sname, Values::Scale)?,
                 }
             }
             d => return Err(tensor_err(&wname, format!("unsupported dtype {d:?}"))),
         };
-        let bname = format!("{}.bias", spec.name);
-        let bias = self
-            .tensor_f32(&bname)
-            .ok_or_else(|| tensor_err(&bname, "missing"))?;
+        drop(buf);
+        let bias = self.read_f32(&format!("{}.bias", spec.name), Values::Finite)?;
         Ok((w, bias))
     }
 }
@@ -1201,6 +1391,138 @@ mod tests {
             j.replace("\"f32\"", "\"int4\"")
         });
         assert!(err_of(&quant).contains("int4"));
+    }
+
+    /// A file in the temp dir, removed on drop.
+    struct TempFile(PathBuf);
+    impl TempFile {
+        fn new(tag: &str, bytes: &[u8]) -> Self {
+            let p = std::env::temp_dir().join(format!(
+                "econgrasp-model-{}-{tag}.safetensors",
+                std::process::id()
+            ));
+            std::fs::write(&p, bytes).unwrap();
+            TempFile(p)
+        }
+    }
+    impl Drop for TempFile {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+
+    /// Loading from a file (read tensor by tensor, never held whole) refuses exactly what
+    /// loading from memory refuses, with the same reason (after the path), and reads the same
+    /// layers; a file changed after loading is refused when a layer is read, not mis-read.
+    #[test]
+    fn file_load_refuses_and_reads_what_memory_load_does() {
+        let (f32b, _) = edge_bytes(Quantization::F32);
+        let (i8b, _) = edge_bytes(Quantization::Int8PerChannel);
+        let id = |j: String| j;
+        let nan = rewrite(
+            &f32b,
+            &mut |n, d, s, mut b| {
+                if n == "backbone.block4.0.conv2.weight" {
+                    // 1.8 MB: past the first read chunk, the index counts across chunks.
+                    assert!(b.len() > READ_CHUNK + 4);
+                    b[1_200_000..1_200_004].copy_from_slice(&f32::INFINITY.to_le_bytes());
+                }
+                Some((d, s, b))
+            },
+            None,
+            &id,
+        );
+        let scale = rewrite(
+            &i8b,
+            &mut |n, d, s, mut b| {
+                if n == "view.conv1.weight_scale" {
+                    b[8..12].copy_from_slice(&(-1f32).to_le_bytes());
+                }
+                Some((d, s, b))
+            },
+            None,
+            &id,
+        );
+        let m128 = rewrite(
+            &i8b,
+            &mut |n, d, s, mut b| {
+                if n == "backbone.block8.0.conv2.weight" {
+                    let l = b.len();
+                    b[l - 1] = 0x80;
+                }
+                Some((d, s, b))
+            },
+            None,
+            &id,
+        );
+        let missing = rewrite(
+            &f32b,
+            &mut |n, d, s, b| (n != "view.conv2.bias").then_some((d, s, b)),
+            None,
+            &id,
+        );
+        let mut padded = f32b.clone();
+        padded.extend_from_slice(&[0; 8]);
+        let mut huge = f32b.clone();
+        huge[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        let bad: Vec<(&str, Vec<u8>)> = vec![
+            ("empty", vec![]),
+            ("short", vec![1, 2, 3]),
+            ("half", f32b[..f32b.len() / 2].to_vec()),
+            ("hundred", f32b[..100].to_vec()),
+            ("huge", huge),
+            ("padded", padded),
+            ("nan", nan),
+            ("scale", scale),
+            ("m128", m128),
+            ("missing", missing),
+        ];
+        for (tag, bytes) in &bad {
+            let mem = err_of(bytes);
+            let f = TempFile::new(tag, bytes);
+            let file = Model::load(&f.0).unwrap_err().to_string();
+            let prefix = format!("{}: ", f.0.display());
+            assert_eq!(file.strip_prefix(&prefix).unwrap_or(&file), mem, "{tag}");
+        }
+        assert_eq!(
+            err_of(&bad[6].1),
+            "tensor `backbone.block4.0.conv2.weight`: value [300000] = inf is not finite"
+        );
+
+        for bytes in [&f32b, &i8b] {
+            let f = TempFile::new("good", bytes);
+            let file = Model::load(&f.0).unwrap();
+            let mem = Model::from_bytes(bytes).unwrap();
+            assert_eq!(file.file_bytes(), bytes.len());
+            assert_eq!(file.config(), mem.config());
+            assert_eq!(file.bytes_by_dtype(), mem.bytes_by_dtype());
+            for s in layers(&ArchConfig::edge()) {
+                let (a, b) = (file.read_layer(&s).unwrap(), mem.read_layer(&s).unwrap());
+                assert_eq!(a.1, b.1);
+                match (a.0, b.0) {
+                    (Weights::F32(x), Weights::F32(y)) => assert_eq!(x, y),
+                    (Weights::I8 { q, scale }, Weights::I8 { q: q2, scale: s2 }) => {
+                        assert_eq!((q, scale), (q2, s2))
+                    }
+                    _ => panic!("{}: dtypes differ", s.name),
+                }
+            }
+            // Changed on disk after loading: a NaN where a weight was, then a shorter file.
+            let spec = layer_spec(&ArchConfig::edge(), "view.conv1");
+            let e = &file.tensors["view.conv1.bias"];
+            let mut changed = bytes.to_vec();
+            changed[e.start..e.start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+            std::fs::write(&f.0, &changed).unwrap();
+            let err = file.read_layer(&spec).unwrap_err().to_string();
+            assert_eq!(
+                err,
+                "tensor `view.conv1.bias`: value [0] = NaN is not finite"
+            );
+            std::fs::write(&f.0, &bytes[..bytes.len() - 1]).unwrap();
+            let err = file.read_layer(&spec).unwrap_err().to_string();
+            assert!(err.contains("changed since it was loaded"), "{err}");
+            assert!(file.tensor_f32("view.conv1.bias").is_none());
+        }
     }
 
     #[test]
