@@ -12,7 +12,7 @@
 use criterion::{
     black_box, criterion_group, criterion_main, Bencher, BenchmarkId, Criterion, Throughput,
 };
-use econgrasp_runtime::kernels::{self, pool::ThreadPool, portable, PackedMatrix, Path};
+use econgrasp_runtime::kernels::{self, pool::ThreadPool, portable, PackedMatrix, Path, QuantBuf};
 use std::collections::HashMap;
 use std::time::Duration;
 
@@ -76,6 +76,14 @@ fn paths() -> Vec<Path> {
         .collect()
 }
 
+/// The paths with a kernel of their own for f32 (AMX runs f32 on the AVX-512 kernel) or int8.
+fn paths_for(int8: bool) -> Vec<Path> {
+    paths()
+        .into_iter()
+        .filter(|&p| int8 || p != Path::Amx)
+        .collect()
+}
+
 fn config() -> Criterion {
     Criterion::default()
         .sample_size(10)
@@ -107,7 +115,7 @@ fn bench_dense(c: &mut Criterion) {
             let (q, s) = quantize(&w, cout);
             let mut y = vec![0f32; rows * cout];
             g.throughput(Throughput::Elements(kernels::gemm_flops(rows, cin, cout)));
-            for p in paths() {
+            for p in paths_for(int8) {
                 let m = if int8 {
                     PackedMatrix::from_i8_on(p, cin, cout, &q, &s)
                 } else {
@@ -216,7 +224,7 @@ fn bench_sparse_conv(c: &mut Criterion) {
                 "subm_conv_f32"
             });
             g.throughput(Throughput::Elements(flops));
-            for p in paths() {
+            for p in paths_for(int8) {
                 let mats: Vec<PackedMatrix> = ws
                     .iter()
                     .map(|w| {
@@ -228,23 +236,29 @@ fn bench_sparse_conv(c: &mut Criterion) {
                         }
                     })
                     .collect();
-                let conv = |pool: Option<&ThreadPool>, y: &mut [f32]| {
-                    // centre offset (13) first as a direct GEMM, then the others
-                    mats[13].matmul_with(pool, &x, n, y, false);
+                // As the backbone runs it: int8 inputs quantised once per convolution (an f32
+                // matrix leaves `xq` empty and the products read `x`), the centre offset (13)
+                // first as a direct GEMM, then the others.
+                let mut xq = QuantBuf::new(n, cin);
+                let conv = |pool: Option<&ThreadPool>, y: &mut [f32], xq: &mut QuantBuf| {
+                    mats[13].quantize_input(&x, n, xq);
+                    mats[13].matmul_quantized_with(pool, &x, xq, n, y, false);
                     for (k, (ins, outs)) in maps.iter().enumerate() {
                         if k != 13 {
-                            mats[k].gather_matmul_scatter_add_with(pool, &x, ins, outs, y);
+                            mats[k].gather_matmul_scatter_add_quantized_with(
+                                pool, &x, xq, ins, outs, y,
+                            );
                         }
                     }
                 };
                 let name = mats[0].kernel_name();
                 g.bench_function(BenchmarkId::new(name, &shape), |b| {
-                    run(b, || conv(None, &mut y))
+                    run(b, || conv(None, &mut y, &mut xq))
                 });
                 if p == Path::best() && !cpu_clock() {
                     let id = format!("{name}-threads{}", pool.threads());
                     g.bench_function(BenchmarkId::new(id, &shape), |b| {
-                        run(b, || conv(Some(&pool), &mut y))
+                        run(b, || conv(Some(&pool), &mut y, &mut xq))
                     });
                 }
             }
@@ -302,6 +316,9 @@ fn bench_gather_step(c: &mut Criterion) {
             PackedMatrix::from_f32_on(p, cin, cout, &w),
             PackedMatrix::from_i8_on(p, cin, cout, &q, &s),
         ] {
+            if !paths_for(m.is_quantized()).contains(&p) {
+                continue;
+            }
             g.bench_function(BenchmarkId::new(m.kernel_name(), &shape), |b| {
                 run(b, || {
                     m.gather_matmul_scatter_add_with(None, black_box(&x), ins, outs, &mut y)

@@ -6,7 +6,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
-use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
 use std::arch::x86_64::*;
 
 pub(crate) struct Avx2F32;
@@ -59,7 +59,7 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
             bv[v] = _mm256_loadu_ps(bp.add(8 * v));
         }
         for r in 0..MR {
-            let av = _mm256_broadcast_ss(&*a.add(r * KC_F32 + p));
+            let av = _mm256_broadcast_ss(&*a.add(r * STRIP_F32 + p));
             for v in 0..NV {
                 acc[r][v] = _mm256_fmadd_ps(av, bv[v], acc[r][v]);
             }
@@ -127,7 +127,8 @@ unsafe fn i8_tile<const MR: usize, const NV: usize>(
             babs[v] = _mm256_abs_epi8(bv[v]);
         }
         for r in 0..MR {
-            let av = _mm256_set1_epi32((a.add(r * KC_I8 + 4 * g) as *const i32).read_unaligned());
+            let av =
+                _mm256_set1_epi32((a.add(r * STRIP_I8 + 4 * g) as *const i32).read_unaligned());
             for v in 0..NV {
                 let s = _mm256_sign_epi8(av, bv[v]);
                 let p16 = _mm256_maddubs_epi16(babs[v], s);

@@ -5,7 +5,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
-use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
 use std::arch::x86_64::*;
 
 pub(crate) struct Avx512F32;
@@ -38,7 +38,7 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
             bv[v] = _mm512_loadu_ps(bp.add(16 * v));
         }
         for r in 0..MR {
-            let av = _mm512_set1_ps(*a.add(r * KC_F32 + p));
+            let av = _mm512_set1_ps(*a.add(r * STRIP_F32 + p));
             for v in 0..NV {
                 acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
             }
@@ -110,7 +110,8 @@ unsafe fn vnni_tile<const MR: usize, const NV: usize>(
             bv[v] = _mm512_loadu_si512(bp.add(64 * v) as *const _);
         }
         for r in 0..MR {
-            let av = _mm512_set1_epi32((a.add(r * KC_I8 + 4 * g) as *const i32).read_unaligned());
+            let av =
+                _mm512_set1_epi32((a.add(r * STRIP_I8 + 4 * g) as *const i32).read_unaligned());
             for v in 0..NV {
                 acc[r][v] = _mm512_dpbusd_epi32(acc[r][v], av, bv[v]);
             }
@@ -175,10 +176,28 @@ impl I8Kernel for Avx512Vnni {
     unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
         quantize512(x, n, inv, 0x80, dst)
     }
+    unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
+        load_row512(src, n, dst, padded, 0x80)
+    }
+}
+
+/// [`I8Kernel::load_row`] in 64-byte masked loads (no `memcpy` call per row).
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(crate) unsafe fn load_row512(src: *const u8, n: usize, dst: *mut u8, padded: usize, xor: u8) {
+    let fill = _mm512_set1_epi8(xor as i8);
+    let mut i = 0;
+    while i < padded {
+        let left = n.saturating_sub(i);
+        let m: __mmask64 = if left >= 64 { !0 } else { (1u64 << left) - 1 };
+        let v = _mm512_mask_loadu_epi8(fill, m, src.add(i) as *const i8);
+        _mm512_storeu_si512(dst.add(i) as *mut _, v);
+        i += 64;
+    }
 }
 
 #[target_feature(enable = "avx512f")]
-unsafe fn absmax512(x: *const f32, n: usize) -> f32 {
+pub(crate) unsafe fn absmax512(x: *const f32, n: usize) -> f32 {
     let mut m = _mm512_setzero_ps();
     let mut i = 0;
     while i + 16 <= n {
@@ -194,7 +213,7 @@ unsafe fn absmax512(x: *const f32, n: usize) -> f32 {
 
 /// Same values as [`super::int8::quantize`]: clamp, round to nearest even, saturate to i8.
 #[target_feature(enable = "avx512f")]
-unsafe fn quantize512(x: *const f32, n: usize, inv: f32, xor: u8, dst: *mut u8) {
+pub(crate) unsafe fn quantize512(x: *const f32, n: usize, inv: f32, xor: u8, dst: *mut u8) {
     let s = _mm512_set1_ps(inv);
     let lo = _mm512_set1_ps(-127.0);
     let hi = _mm512_set1_ps(127.0);

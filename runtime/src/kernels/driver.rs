@@ -10,13 +10,28 @@
 use std::mem::MaybeUninit;
 
 /// Largest `MR` of any micro-kernel (the strip buffers are sized for it).
-pub(crate) const MAX_MR: usize = 12;
+pub(crate) const MAX_MR: usize = 32;
 /// f32 strip: `K` chunk (floats per row).
 pub(crate) const KC_F32: usize = 512;
-/// int8 strip: `K` chunk (bytes per row), a multiple of 4.
+/// int8 strip: `K` chunk (bytes per row), a multiple of [`I8_CHUNK_ALIGN`].
 pub(crate) const KC_I8: usize = 2048;
+/// Distance between strip rows: one cache line more than the chunk, so that the rows of a
+/// strip fall in different L1 sets (at exactly 2 KiB apart they share two of the 64 sets and
+/// evict each other).
+pub(crate) const STRIP_F32: usize = KC_F32 + 16;
+/// See [`STRIP_F32`] (bytes).
+pub(crate) const STRIP_I8: usize = KC_I8 + 64;
+/// Every int8 kernel splits `K` at the same multiples of 64 bytes (the AMX tile depth), so the
+/// per-chunk float partials, and with them the results, are the same on every path.
+pub(crate) const I8_CHUNK_ALIGN: usize = 64;
 
-/// An f32 micro-kernel: `c[r][0..nvalid] (+)= Σ_p a[r·KC_F32 + p] · b[p·stride + j]` for
+/// Groups of 4 `k` per packed int8 panel for a kernel whose `K` steps are `kpad` bytes:
+/// `ceil(cin/4)` rounded up to whole steps (the padding weights are zero).
+pub(crate) fn packed_groups(cin: usize, kpad: usize) -> usize {
+    cin.div_ceil(kpad) * kpad / 4
+}
+
+/// An f32 micro-kernel: `c[r][0..nvalid] (+)= Σ_p a[r·STRIP_F32 + p] · b[p·stride + j]` for
 /// `r < mr`, `p < kc`, where `stride` is `NR`, or `VW` for a panel no wider than one vector.
 pub(crate) trait F32Kernel {
     const MR: usize;
@@ -38,7 +53,7 @@ pub(crate) trait F32Kernel {
 }
 
 /// An int8 micro-kernel over `groups` groups of 4 `k`: integer dot `d[r][j]` of the strip row
-/// (`KC_I8` bytes apart, XORed with `XOR`) with panel `b` (`stride·4` bytes per group), then
+/// (`STRIP_I8` bytes apart, XORed with `XOR`) with panel `b` (`stride·4` bytes per group), then
 /// `c[r][j] (+)= ((d − corr[j]) as f32) · (sa[r] · sw[j])` (`corr` may be null: no correction).
 pub(crate) trait I8Kernel {
     const MR: usize;
@@ -46,6 +61,14 @@ pub(crate) trait I8Kernel {
     const VW: usize;
     /// XOR applied to each quantised activation byte (0x80 turns i8 into u8 for `vpdpbusd`).
     const XOR: u8;
+    /// `K` bytes per step of the kernel: the strip and the panels are padded to a multiple
+    /// (padding activations are `XOR`, i.e. zero, and padding weights zero).
+    const KPAD: usize = 4;
+    /// Per-thread set-up before a GEMM's first tile (AMX loads its tile configuration).
+    ///
+    /// # Safety
+    /// CPU features present.
+    unsafe fn begin() {}
     /// # Safety
     /// As for [`F32Kernel::tile`]; `sw` (and `corr` unless null) hold `stride` values.
     #[allow(clippy::too_many_arguments)]
@@ -62,6 +85,17 @@ pub(crate) trait I8Kernel {
         sw: *const f32,
         corr: *const i32,
     );
+    /// Copies `n` prequantised bytes of a row into the strip at `dst` and pads it with `XOR`
+    /// up to `padded` bytes (bytes after `padded`, up to the next multiple of 64 inside the
+    /// strip row, may be overwritten too).
+    ///
+    /// # Safety
+    /// `src` valid for `n` reads, `dst` for `padded.next_multiple_of(64)` writes; CPU features
+    /// present.
+    unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
+        std::ptr::copy_nonoverlapping(src, dst, n);
+        std::ptr::write_bytes(dst.add(n), Self::XOR, padded - n);
+    }
     /// `max |x[i]|` over `n` floats.
     ///
     /// # Safety
@@ -132,9 +166,9 @@ unsafe impl Send for Operands<'_> {}
 unsafe impl Sync for Operands<'_> {}
 
 #[repr(C, align(64))]
-struct StripF32([f32; MAX_MR * KC_F32]);
+struct StripF32([f32; MAX_MR * STRIP_F32]);
 #[repr(C, align(64))]
-struct StripI8([u8; MAX_MR * KC_I8]);
+struct StripI8([u8; MAX_MR * STRIP_I8]);
 
 /// Even split of `k` into chunks of at most `max` (rounded up to `align`): `(count, size)`.
 pub(crate) fn chunks(k: usize, max: usize, align: usize) -> (usize, usize) {
@@ -190,7 +224,7 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
             let k0 = c * kcs;
             let kc = kcs.min(cin - k0);
             for r in 0..mr {
-                std::ptr::copy_nonoverlapping(xs[r].add(k0), a.add(r * KC_F32), kc);
+                std::ptr::copy_nonoverlapping(xs[r].add(k0), a.add(r * STRIP_F32), kc);
             }
             for pj in panels.clone() {
                 let j0 = pj * K::NR;
@@ -226,8 +260,9 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
 ) {
     let mut strip = MaybeUninit::<StripI8>::uninit();
     let a = strip.as_mut_ptr() as *mut u8;
-    let (nch, kcs) = chunks(cin, KC_I8, 4);
-    let kgroups = cin.div_ceil(4);
+    let (nch, kcs) = chunks(cin, KC_I8, I8_CHUNK_ALIGN);
+    let kgroups = packed_groups(cin, K::KPAD);
+    K::begin();
     let mut i0 = rows.start;
     while i0 < rows.end {
         let mr = K::MR.min(rows.end - i0);
@@ -258,15 +293,16 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
             let k0 = c * kcs;
             let kc = kcs.min(cin - k0);
             let kc4 = kc.div_ceil(4) * 4;
+            let kcp = kc.div_ceil(K::KPAD) * K::KPAD;
             for r in 0..mr {
-                let dst = a.add(r * KC_I8);
+                let dst = a.add(r * STRIP_I8);
                 if ops.xq.is_some() {
-                    std::ptr::copy_nonoverlapping(qrows[r].add(k0), dst, kc4);
-                    continue;
-                }
-                K::quantize(xs[r].add(k0), kc, inv[r], dst);
-                for t in kc..kc4 {
-                    *dst.add(t) = K::XOR;
+                    K::load_row(qrows[r].add(k0), kc4, dst, kcp);
+                } else {
+                    K::quantize(xs[r].add(k0), kc, inv[r], dst);
+                    if kcp > kc {
+                        std::ptr::write_bytes(dst.add(kc), K::XOR, kcp - kc);
+                    }
                 }
             }
             for pj in panels.clone() {
@@ -285,7 +321,7 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
                 };
                 K::tile(
                     mr,
-                    kc4 / 4,
+                    kcp / 4,
                     a,
                     b,
                     stride,

@@ -1,12 +1,12 @@
 //! Matrix kernels. Weights are packed once at load time into a [`PackedMatrix`]; every layer of the
 //! backbone and the heads multiplies through it, so the kernel choice (portable, AVX2+FMA,
-//! AVX-512/VNNI) is made in one place.
+//! AVX-512/VNNI, AMX) is made in one place.
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
 //!
 //! - The instruction set is detected once ([`default_path`], overridable with
-//!   `ECONGRASP_KERNEL=portable|avx2|avx512`); a matrix is packed for one [`Path`] and always runs
+//!   `ECONGRASP_KERNEL=portable|avx2|avx512|amx`); a matrix is packed for one [`Path`] and always runs
 //!   on it, so tests and benches can build the same weights for several paths side by side.
 //! - f32 matrices run the f32 micro-kernels; matrices built with [`PackedMatrix::from_i8`] run
 //!   the int8 kernels (per-row activation quantisation, see [`int8`]), never a dequantised copy.
@@ -17,6 +17,8 @@
 //!   every row is computed the same way whatever the split, so results are bit-identical to one
 //!   thread. Nothing here allocates per call.
 
+#[cfg(target_arch = "x86_64")]
+mod amx;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -53,11 +55,13 @@ pub enum Path {
     Avx2,
     /// AVX-512F (f32) and AVX-512 VNNI `vpdpbusd` (int8; AVX2 int8 where VNNI is missing).
     Avx512,
+    /// AVX-512F (f32) and AMX `tdpbssd` tiles (int8), on CPUs whose OS grants AMX state.
+    Amx,
 }
 
 impl Path {
     /// All paths, slowest first.
-    pub const ALL: [Path; 3] = [Path::Portable, Path::Avx2, Path::Avx512];
+    pub const ALL: [Path; 4] = [Path::Portable, Path::Avx2, Path::Avx512, Path::Amx];
 
     /// Whether this CPU can run the path's f32 kernels.
     pub fn supported(self) -> bool {
@@ -67,6 +71,8 @@ impl Path {
             Path::Avx2 => cpu().avx2_fma,
             #[cfg(target_arch = "x86_64")]
             Path::Avx512 => cpu().avx512f && cpu().avx2_fma,
+            #[cfg(target_arch = "x86_64")]
+            Path::Amx => Path::Avx512.supported() && cpu().avx512vnni && amx::available(),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -78,15 +84,17 @@ impl Path {
             Path::Portable => "portable",
             Path::Avx2 => "avx2",
             Path::Avx512 => "avx512",
+            Path::Amx => "amx",
         }
     }
 
-    /// Parses `portable`, `avx2` or `avx512` (case-insensitive).
+    /// Parses `portable`, `avx2`, `avx512` or `amx` (case-insensitive).
     pub fn parse(s: &str) -> Option<Path> {
         match s.trim().to_ascii_lowercase().as_str() {
             "portable" | "scalar" | "generic" => Some(Path::Portable),
             "avx2" | "avx2-fma" => Some(Path::Avx2),
             "avx512" | "avx-512" | "avx512-vnni" | "avx512f" => Some(Path::Avx512),
+            "amx" | "avx512-amx" | "amx-int8" => Some(Path::Amx),
             _ => None,
         }
     }
@@ -98,13 +106,15 @@ impl Path {
             Path::Avx2 => Int8Kernel::Avx2,
             Path::Avx512 if cpu().avx512vnni => Int8Kernel::Avx512Vnni,
             Path::Avx512 => Int8Kernel::Avx2,
+            Path::Amx => Int8Kernel::Amx,
         }
     }
 
     /// Descriptive name of the f32 and int8 kernels of this path on this CPU:
-    /// `"avx512-vnni"`, `"avx512"` (int8 on AVX2), `"avx2-fma"` or `"portable"`.
+    /// `"avx512-amx"`, `"avx512-vnni"`, `"avx512"` (int8 on AVX2), `"avx2-fma"` or `"portable"`.
     pub fn describe(self) -> &'static str {
         match (self, self.int8_kernel()) {
+            (Path::Amx, _) => "avx512-amx",
             (Path::Avx512, Int8Kernel::Avx512Vnni) => "avx512-vnni",
             (Path::Avx512, _) => "avx512",
             (Path::Avx2, _) => "avx2-fma",
@@ -127,6 +137,7 @@ enum Int8Kernel {
     Portable,
     Avx2,
     Avx512Vnni,
+    Amx,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -145,6 +156,7 @@ fn cpu() -> CpuFeatures {
                 avx2_fma: is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
                 avx512f: is_x86_feature_detected!("avx512f"),
                 avx512vnni: is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("avx512vnni"),
             }
         }
@@ -156,7 +168,7 @@ fn cpu() -> CpuFeatures {
 }
 
 /// The path new matrices are packed for: the best this CPU supports, or `ECONGRASP_KERNEL`
-/// (`portable`, `avx2`, `avx512`) when set; a request the CPU cannot run falls back to the best
+/// (`portable`, `avx2`, `avx512`, `amx`) when set; a request the CPU cannot run falls back to the best
 /// supported path below it, with a warning on stderr. Decided once per process.
 pub fn default_path() -> Path {
     static PATH: OnceLock<Path> = OnceLock::new();
@@ -168,7 +180,7 @@ pub fn default_path() -> Path {
         match Path::parse(&req) {
             None => {
                 eprintln!(
-                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx512; using {}",
+                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx512|amx; using {}",
                     best.name()
                 );
                 best
@@ -191,7 +203,8 @@ pub fn default_path() -> Path {
     })
 }
 
-/// Name of the kernels new matrices use, e.g. `"avx512-vnni"`, `"avx2-fma"`, `"portable"`.
+/// Name of the kernels new matrices use, e.g. `"avx512-amx"`, `"avx512-vnni"`, `"avx2-fma"`,
+/// `"portable"`.
 pub fn active_path() -> &'static str {
     default_path().describe()
 }
@@ -274,27 +287,52 @@ pub struct PackedMatrix {
     data: Packed,
 }
 
-/// Panel geometry `(MR, NR, VW)` of the kernel that runs a packed matrix.
-fn geometry(p: &Packed, path: Path) -> (usize, usize, usize) {
-    use portable::{PortableF32, PortableI8};
+/// Panel geometry `(MR, NR, VW)` of the f32 kernel of a path.
+fn f32_geometry(path: Path) -> (usize, usize, usize) {
     macro_rules! g {
         ($k:ty) => {
             (<$k>::MR, <$k>::NR, <$k>::VW)
         };
     }
-    match (p, path) {
-        (Packed::F32(_), Path::Portable) => g!(PortableF32),
+    match path {
+        Path::Portable => g!(portable::PortableF32),
         #[cfg(target_arch = "x86_64")]
-        (Packed::F32(_), Path::Avx2) => g!(avx2::Avx2F32),
+        Path::Avx2 => g!(avx2::Avx2F32),
         #[cfg(target_arch = "x86_64")]
-        (Packed::F32(_), Path::Avx512) => g!(avx512::Avx512F32),
-        (Packed::I8(Int8Kernel::Portable, _), _) => g!(PortableI8),
-        #[cfg(target_arch = "x86_64")]
-        (Packed::I8(Int8Kernel::Avx2, _), _) => g!(avx2::Avx2I8),
-        #[cfg(target_arch = "x86_64")]
-        (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => g!(avx512::Avx512Vnni),
+        Path::Avx512 | Path::Amx => g!(avx512::Avx512F32),
         #[allow(unreachable_patterns)]
         _ => unreachable!("path not compiled for this target"),
+    }
+}
+
+/// Panel geometry `(MR, NR, VW, KPAD)` of an int8 kernel.
+fn i8_geometry(k: Int8Kernel) -> (usize, usize, usize, usize) {
+    macro_rules! g {
+        ($k:ty) => {
+            (<$k>::MR, <$k>::NR, <$k>::VW, <$k>::KPAD)
+        };
+    }
+    match k {
+        Int8Kernel::Portable => g!(portable::PortableI8),
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::Avx2 => g!(avx2::Avx2I8),
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::Avx512Vnni => g!(avx512::Avx512Vnni),
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::Amx => g!(amx::AmxI8),
+        #[allow(unreachable_patterns)]
+        _ => unreachable!("int8 kernel not compiled for this target"),
+    }
+}
+
+/// Panel geometry `(MR, NR, VW)` of the kernel that runs a packed matrix.
+fn geometry(p: &Packed, path: Path) -> (usize, usize, usize) {
+    match p {
+        Packed::F32(_) => f32_geometry(path),
+        Packed::I8(k, _) => {
+            let (mr, nr, vw, _) = i8_geometry(*k);
+            (mr, nr, vw)
+        }
     }
 }
 
@@ -330,15 +368,13 @@ impl PackedMatrix {
             "kernel path {} is not supported by this CPU",
             path.name()
         );
-        let mut m = PackedMatrix {
+        let (_, nr, vw) = f32_geometry(path);
+        PackedMatrix {
             cin,
             cout,
             path,
-            data: Packed::F32(AlignedBuf::zeroed(0)),
-        };
-        let (_, nr, vw) = geometry(&m.data, path);
-        m.data = Packed::F32(pack::pack_f32(cin, cout, w, nr, vw));
-        m
+            data: Packed::F32(pack::pack_f32(cin, cout, w, nr, vw)),
+        }
     }
 
     /// [`from_i8`](Self::from_i8) for an explicit path. Panics if the CPU lacks it.
@@ -351,17 +387,12 @@ impl PackedMatrix {
             path.name()
         );
         let k = path.int8_kernel();
-        let empty = PackedI8 {
-            q: AlignedBuf::zeroed(0),
-            scale: AlignedBuf::zeroed(0),
-            corr: AlignedBuf::zeroed(0),
-        };
-        let (_, nr, vw) = geometry(&Packed::I8(k, empty), path);
+        let (_, nr, vw, kpad) = i8_geometry(k);
         PackedMatrix {
             cin,
             cout,
             path,
-            data: Packed::I8(k, pack::pack_i8(cin, cout, q, scale, nr, vw)),
+            data: Packed::I8(k, pack::pack_i8(cin, cout, q, scale, (nr, vw, kpad))),
         }
     }
 
@@ -378,16 +409,17 @@ impl PackedMatrix {
     pub fn path(&self) -> Path {
         self.path
     }
-    /// The kernel that runs this matrix: `"avx512-f32"`, `"avx512-vnni-int8"`, `"avx2-fma-f32"`,
-    /// `"avx2-int8"`, `"portable-f32"` or `"portable-int8"`.
+    /// The kernel that runs this matrix: `"avx512-f32"`, `"amx-int8"`, `"avx512-vnni-int8"`,
+    /// `"avx2-fma-f32"`, `"avx2-int8"`, `"portable-f32"` or `"portable-int8"`.
     pub fn kernel_name(&self) -> &'static str {
         match (&self.data, self.path) {
             (Packed::F32(_), Path::Portable) => "portable-f32",
             (Packed::F32(_), Path::Avx2) => "avx2-fma-f32",
-            (Packed::F32(_), Path::Avx512) => "avx512-f32",
+            (Packed::F32(_), Path::Avx512 | Path::Amx) => "avx512-f32",
             (Packed::I8(Int8Kernel::Portable, _), _) => "portable-int8",
             (Packed::I8(Int8Kernel::Avx2, _), _) => "avx2-int8",
             (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => "avx512-vnni-int8",
+            (Packed::I8(Int8Kernel::Amx, _), _) => "amx-int8",
         }
     }
     /// Bytes held by the packed weights (scales included).
@@ -576,7 +608,7 @@ impl PackedMatrix {
                 gemm_f32::<avx2::Avx2F32>(b.as_slice(), ci, co, ops, rows, panels)
             }
             #[cfg(target_arch = "x86_64")]
-            (Packed::F32(b), Path::Avx512) => {
+            (Packed::F32(b), Path::Avx512 | Path::Amx) => {
                 gemm_f32::<avx512::Avx512F32>(b.as_slice(), ci, co, ops, rows, panels)
             }
             (Packed::I8(k, p), _) => {
@@ -591,6 +623,8 @@ impl PackedMatrix {
                     Int8Kernel::Avx512Vnni => {
                         gemm_i8::<avx512::Avx512Vnni>(q, s, c, ci, co, ops, rows, panels)
                     }
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::Amx => gemm_i8::<amx::AmxI8>(q, s, c, ci, co, ops, rows, panels),
                     #[allow(unreachable_patterns)]
                     _ => unreachable!("int8 kernel not compiled for this target"),
                 }
@@ -697,6 +731,10 @@ impl PackedMatrix {
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx512Vnni => {
                         driver::quantize_rows::<avx512::Avx512Vnni>(xp, n, ci, qp, stride, sp)
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::Amx => {
+                        driver::quantize_rows::<amx::AmxI8>(xp, n, ci, qp, stride, sp)
                     }
                     #[allow(unreachable_patterns)]
                     _ => unreachable!("int8 kernel not compiled for this target"),

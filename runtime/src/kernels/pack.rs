@@ -2,9 +2,10 @@
 //!
 //! f32: panels of `NR` output columns, each `[cin][NR]` row-major (a last panel no wider than one
 //! vector `VW` is `[cin][VW]`), zero-padded; panel `j` starts at `j·NR·cin`.
-//! int8: panels of `NR` columns, each `[ceil(cin/4)][NR][4]`: the 4 consecutive `k` of one output
-//! column are adjacent, which is the operand shape of `vpdpbusd` / `pmaddubsw`+`pmaddwd`; panel
-//! `j` starts at `j·NR·ceil(cin/4)·4`. Scales and the `vpdpbusd` zero-point correction are padded
+//! int8: panels of `NR` columns, each `[G][NR][4]` with `G = driver::packed_groups(cin, kpad)`
+//! (`ceil(cin/4)`, rounded up to the kernel's `K` step): the 4 consecutive `k` of one output
+//! column are adjacent, which is the operand shape of `vpdpbusd` / `pmaddubsw`+`pmaddwd` and of
+//! an AMX B tile; panel `j` starts at `j·NR·G·4`. Scales and the `vpdpbusd` zero-point correction are padded
 //! to whole panels. Buffers are 64-byte aligned.
 
 /// Element types that are valid for any bit pattern (so a zeroed buffer is a valid value).
@@ -103,20 +104,21 @@ pub(crate) struct PackedI8 {
     pub corr: AlignedBuf<i32>,
 }
 
-/// Packs row-major int8 `q[cin][cout]` with scales `[cout]` into `NR`-column panels.
+/// Packs row-major int8 `q[cin][cout]` with scales `[cout]` into `NR`-column panels of a
+/// kernel with `K` steps of `kpad` bytes.
 pub(crate) fn pack_i8(
     cin: usize,
     cout: usize,
     q: &[i8],
     scale: &[f32],
-    nr: usize,
-    vw: usize,
+    (nr, vw, kpad): (usize, usize, usize),
 ) -> PackedI8 {
+    use super::driver::{chunks, packed_groups, I8_CHUNK_ALIGN, KC_I8};
     let np = cout.div_ceil(nr);
-    let g = cin.div_ceil(4);
+    let g = packed_groups(cin, kpad);
     let mut qb = AlignedBuf::zeroed(np * nr * g * 4);
     let mut sb = AlignedBuf::zeroed(np * nr);
-    let nch = super::driver::chunks(cin, super::driver::KC_I8, 4).0;
+    let (nch, kcs) = chunks(cin, KC_I8, I8_CHUNK_ALIGN);
     let mut cb = AlignedBuf::zeroed(nch * np * nr);
     let out = qb.as_mut_slice();
     for pj in 0..np {
@@ -133,7 +135,6 @@ pub(crate) fn pack_i8(
     }
     sb.as_mut_slice()[..cout].copy_from_slice(scale);
     let corr = cb.as_mut_slice();
-    let (_, kcs) = super::driver::chunks(cin, super::driver::KC_I8, 4);
     for p in 0..cin {
         let row = (p / kcs.max(1)) * np * nr;
         for o in 0..cout {

@@ -36,7 +36,7 @@ pub fn gemm_f32(
     }
 }
 
-use super::driver::{F32Kernel, I8Kernel, KC_F32, KC_I8, MAX_MR};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
 
 /// Lanes of the narrowest common SIMD register (SSE2 on x86-64, NEON on aarch64): the tiles
 /// below are written as operations on `[T; LANES]` rows, which LLVM's SLP vectoriser maps one to
@@ -72,7 +72,7 @@ unsafe fn f32_tile<const MR: usize>(
     let mut s = [[[0f32; LANES]; F32_NV]; MR];
     let mut ar = [std::ptr::null::<f32>(); MR];
     for r in 0..MR {
-        ar[r] = a.add(r * KC_F32);
+        ar[r] = a.add(r * STRIP_F32);
     }
     for p in 0..kc {
         // SAFETY: the panel holds `kc` rows of `NR` floats.
@@ -187,7 +187,7 @@ unsafe fn i8_tile<const MR: usize>(
                 if h == 1 && !two {
                     break;
                 }
-                let ar = &*(a.add(r * KC_I8 + (g + h) * 4) as *const [i8; 4]);
+                let ar = &*(a.add(r * STRIP_I8 + (g + h) * 4) as *const [i8; 4]);
                 for e in 0..2 * LANES {
                     aw[h][e] = ar[e % 4] as i16;
                 }

@@ -407,13 +407,21 @@ fn kernels_reject_out_of_range_index() {
 fn kernels_path_names_and_override_parse() {
     assert_eq!(Path::parse("AVX2"), Some(Path::Avx2));
     assert_eq!(Path::parse("avx512"), Some(Path::Avx512));
+    assert_eq!(Path::parse("amx"), Some(Path::Amx));
     assert_eq!(Path::parse("portable"), Some(Path::Portable));
     assert_eq!(Path::parse("neon"), None);
     assert!(Path::best().supported());
     assert!(default_path().supported());
     let name = active_path();
     assert!(
-        ["avx512-vnni", "avx512", "avx2-fma", "portable"].contains(&name),
+        [
+            "avx512-amx",
+            "avx512-vnni",
+            "avx512",
+            "avx2-fma",
+            "portable"
+        ]
+        .contains(&name),
         "{name}"
     );
     eprintln!("active kernel path: {name}");
