@@ -19,6 +19,7 @@
 //!
 //! All buffers live in [`HeadsWorkspace`], allocated once; the run functions do not allocate.
 
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use crate::engine::stage_clock;
@@ -378,15 +379,13 @@ impl Heads {
         let cfg = &self.cfg;
         let m = seed_xyz.len();
         let (f, nv, ns) = (cfg.feat_dim, cfg.num_views, cfg.cylinder_samples);
-        let (g0, g1, d) = (cfg.group_mlp[0], cfg.group_mlp[1], cfg.attn16_dim());
-        let (p1, t) = (cfg.group_mlp2[1], cfg.token_dim);
+        let t = cfg.token_dim;
         let rows = m * ns;
         check_capacity("seeds", m, ws.max_seeds)?;
         check_len("seed features", m * f, seed_feat.len())?;
         ws.seeds = m;
         let mut clock = stage_clock();
         ws.timings = STAGES.map(|s| (s, Duration::ZERO));
-        // Stages 2–4 run once per chunk of seeds: their times add up.
         let mut lap = |ws: &mut HeadsWorkspace, stage: usize| {
             let now = stage_clock();
             ws.timings[stage].1 += now - clock;
@@ -409,66 +408,30 @@ impl Heads {
         lap(ws, 0);
 
         // Cylinder grouping among the seeds, local coordinates in each seed's gripper frame.
-        let (idx, rot) = (&mut ws.cylinder_idx[..rows], &ws.view_rot[..m]);
-        self.cylinder.query(seed_xyz, seed_xyz, rot, idx);
-        self.cylinder
-            .local_xyz(seed_xyz, seed_xyz, rot, idx, &mut ws.local_xyz[..rows * 3]);
+        self.cylinder_parallel(
+            seed_xyz,
+            &ws.view_rot[..m],
+            &mut ws.cylinder_idx[..rows],
+            &mut ws.local_xyz[..rows * 3],
+        );
         // The feature part of the first grouping layer, once per seed (gathered below).
         self.group0_feat
             .forward(&ws.features, m, &mut ws.feat_proj, false);
         lap(ws, 1);
 
         // Per chunk of seeds (bounded memory, kept in cache): SharedMLP 1, attention over the
-        // samples of each seed, SharedMLP 2 and the max over the samples.
-        for s0 in (0..m).step_by(ws.chunk_seeds) {
-            let n = ws.chunk_seeds.min(m - s0);
-            let cr = n * ns;
-            let (r0, r1) = (s0 * ns, (s0 + n) * ns);
-            // Layer0 = gathered per-seed feature part + per-sample xyz part, ReLU.
-            self.group0_xyz
-                .forward(&ws.local_xyz[r0 * 3..r1 * 3], cr, &mut ws.hidden, false);
-            for (h, &k) in ws.hidden[..cr * g0]
-                .chunks_exact_mut(g0)
-                .zip(&ws.cylinder_idx[r0..r1])
-            {
-                let fp = &ws.feat_proj[k as usize * g0..(k as usize + 1) * g0];
-                for (hv, &fv) in h.iter_mut().zip(fp) {
-                    *hv = (*hv + fv).max(0.0);
-                }
-            }
-            // Layer1 goes through `pool`, then into `grouped` next to the seed xyz.
-            self.group1.forward(&ws.hidden, cr, &mut ws.pool, true);
-            for (r, (gr, mr)) in ws.grouped[..cr * d]
-                .chunks_exact_mut(d)
-                .zip(ws.pool.chunks_exact(g1))
-                .enumerate()
-            {
-                gr[..g1].copy_from_slice(mr);
-                gr[g1..].copy_from_slice(&seed_xyz[s0 + r / ns]);
-            }
-            lap(ws, 2);
-
-            let scratch = AttnScratch {
-                qkv: &mut ws.qkv,
-                ctx: &mut ws.ctx,
-                scores: &mut ws.scores,
+        // samples of each seed, SharedMLP 2 and the max over the samples. The chunks are spread
+        // over the threads (each its own slot of the buffers); each stage's time is the wall
+        // time of the whole loop split in proportion to the time the threads spent in it.
+        let times = self.group_chunks(ws, seed_xyz);
+        lap(ws, 2);
+        let wall = ws.timings[2].1.as_nanos();
+        let spent: u128 = times.iter().map(|t| t.as_nanos()).sum();
+        for (k, t) in times.iter().enumerate() {
+            ws.timings[2 + k].1 = match spent {
+                0 => Duration::ZERO,
+                sum => Duration::from_nanos((wall * t.as_nanos() / sum) as u64),
             };
-            self.attn16
-                .forward(&ws.grouped, n, ns, scratch, &mut ws.attn16);
-            lap(ws, 3);
-
-            self.group2_0.forward(&ws.attn16, cr, &mut ws.hidden, true);
-            self.group2_1.forward(&ws.hidden, cr, &mut ws.pool, true);
-            for (j, samples) in ws.pool[..cr * p1].chunks_exact(ns * p1).enumerate() {
-                let out = &mut ws.vp_features[(s0 + j) * p1..(s0 + j + 1) * p1];
-                out.copy_from_slice(&samples[..p1]);
-                for sample in samples.chunks_exact(p1).skip(1) {
-                    for (o, &v) in out.iter_mut().zip(sample) {
-                        *o = o.max(v);
-                    }
-                }
-            }
-            lap(ws, 4);
         }
 
         // Four part tokens per seed (no activation): rows of [m·4, t].
@@ -505,18 +468,280 @@ impl Heads {
     }
 }
 
+impl Heads {
+    /// Cylinder neighbours and their local coordinates of every seed (the seeds are the points),
+    /// seeds split over the kernels' pool (each seed's list is computed alone: same results).
+    fn cylinder_parallel(
+        &self,
+        seed_xyz: &[[f32; 3]],
+        rot: &[[f32; 9]],
+        idx: &mut [u32],
+        local: &mut [f32],
+    ) {
+        let (m, ns) = (seed_xyz.len(), self.cylinder.nsample);
+        let part = |c0: usize, c1: usize, idx: &mut [u32], local: &mut [f32]| {
+            let (cs, rs) = (&seed_xyz[c0..c1], &rot[c0..c1]);
+            self.cylinder.query(seed_xyz, cs, rs, idx);
+            self.cylinder.local_xyz(seed_xyz, cs, rs, idx, local);
+        };
+        let tasks = (crate::kernels::threads() * 4).min(m.div_ceil(CYLINDER_TASK_SEEDS));
+        if tasks < 2 {
+            return part(0, m, idx, local);
+        }
+        let (pi, pl) = (SyncMut(idx.as_mut_ptr()), SyncMut(local.as_mut_ptr()));
+        crate::kernels::with_global_pool(|pool| {
+            let Some(pool) = pool else {
+                return part(0, m, idx, local);
+            };
+            pool.run(tasks, &|t| {
+                let (c0, c1) = (t * m / tasks, (t + 1) * m / tasks);
+                // SAFETY: task `t` alone writes seeds c0..c1 of both outputs (`ns` indices and
+                // `3·ns` floats each), which outlive `run`.
+                let (i, l) = unsafe {
+                    (
+                        std::slice::from_raw_parts_mut(pi.get().add(c0 * ns), (c1 - c0) * ns),
+                        std::slice::from_raw_parts_mut(
+                            pl.get().add(c0 * ns * 3),
+                            (c1 - c0) * ns * 3,
+                        ),
+                    )
+                };
+                part(c0, c1, i, l);
+            });
+        })
+    }
+
+    /// The per-chunk grouping stages over all seeds, chunks spread over the kernels' pool:
+    /// each thread takes the next chunk and runs it in its own slot of the buffers with every
+    /// product on itself (one dispatch for the whole loop instead of several per chunk). A chunk
+    /// is computed the same way whichever thread runs it, so results are bit-identical to one
+    /// thread. Returns the time spent in SharedMLP 1, the attention and SharedMLP 2 + max, summed
+    /// over the threads.
+    fn group_chunks(&self, ws: &mut HeadsWorkspace, seed_xyz: &[[f32; 3]]) -> [Duration; 3] {
+        let cfg = &self.cfg;
+        let m = ws.seeds;
+        let (ns, d, p1) = (cfg.cylinder_samples, cfg.attn16_dim(), cfg.group_mlp2[1]);
+        let (hw, pw) = (
+            cfg.group_mlp[0].max(cfg.group_mlp2[0]),
+            cfg.group_mlp[1].max(cfg.group_mlp2[1]),
+        );
+        let chunk = ws.chunk_seeds;
+        let nchunks = m.div_ceil(chunk);
+        let sl = ns.max(4);
+        // Rows each buffer region must hold: every seed's (kept), or one chunk per slot.
+        let cap_rows = if ws.keep_all { m } else { ws.slots * chunk } * ns;
+        assert!(
+            ws.hidden.len() >= cap_rows * hw
+                && ws.grouped.len() >= cap_rows * d
+                && ws.attn16.len() >= cap_rows * d
+                && ws.qkv.len() >= cap_rows * 3 * d
+                && ws.ctx.len() >= cap_rows * d
+                && ws.pool.len() >= cap_rows * pw
+                && ws.scores.len() >= ws.slots * sl
+                && ws.vp_features.len() >= m * p1,
+            "heads workspace too small for its chunks"
+        );
+        let bufs = ChunkBufs {
+            hidden: SyncMut(ws.hidden.as_mut_ptr()),
+            grouped: SyncMut(ws.grouped.as_mut_ptr()),
+            attn16: SyncMut(ws.attn16.as_mut_ptr()),
+            qkv: SyncMut(ws.qkv.as_mut_ptr()),
+            ctx: SyncMut(ws.ctx.as_mut_ptr()),
+            pool: SyncMut(ws.pool.as_mut_ptr()),
+            scores: SyncMut(ws.scores.as_mut_ptr()),
+            vp: SyncMut(ws.vp_features.as_mut_ptr()),
+        };
+        let (keep_all, cidx, local, fproj) = (
+            ws.keep_all,
+            &ws.cylinder_idx[..m * ns],
+            &ws.local_xyz[..m * ns * 3],
+            &ws.feat_proj[..m * cfg.group_mlp[0]],
+        );
+        let next = AtomicUsize::new(0);
+        let spent: [AtomicU64; 3] = Default::default();
+        let task = |t: usize| {
+            let mut times = [Duration::ZERO; 3];
+            loop {
+                let c = next.fetch_add(1, Ordering::Relaxed);
+                if c >= nchunks {
+                    break;
+                }
+                let s0 = c * chunk;
+                let n = chunk.min(m - s0);
+                let base = if keep_all { s0 * ns } else { t * chunk * ns };
+                let cr = n * ns;
+                let b = &bufs;
+                // SAFETY: rows base..base + cr of each buffer belong to this chunk alone (its
+                // seeds' rows when every seed is kept, else slot `t`, which only task `t` uses),
+                // scores slot `t` likewise, and vp_features rows s0..s0 + n; all were checked
+                // against the lengths above and outlive the dispatch.
+                let bufs = unsafe {
+                    ChunkSlices {
+                        hidden: b.hidden.slice(base * hw, cr * hw),
+                        grouped: b.grouped.slice(base * d, cr * d),
+                        attn16: b.attn16.slice(base * d, cr * d),
+                        qkv: b.qkv.slice(base * 3 * d, cr * 3 * d),
+                        ctx: b.ctx.slice(base * d, cr * d),
+                        pool: b.pool.slice(base * pw, cr * pw),
+                        scores: b.scores.slice(t * sl, ns),
+                        vp: b.vp.slice(s0 * p1, n * p1),
+                    }
+                };
+                let rows = s0 * ns..(s0 + n) * ns;
+                let lap = self.group_chunk(
+                    bufs,
+                    &seed_xyz[s0..s0 + n],
+                    &cidx[rows.clone()],
+                    &local[rows.start * 3..rows.end * 3],
+                    fproj,
+                );
+                for (a, l) in times.iter_mut().zip(lap) {
+                    *a += l;
+                }
+            }
+            for (a, l) in spent.iter().zip(times) {
+                a.fetch_add(l.as_nanos() as u64, Ordering::Relaxed);
+            }
+        };
+        let tasks = ws.slots.min(crate::kernels::threads()).min(nchunks);
+        if tasks < 2 {
+            // One thread: every product may still use the pool itself.
+            task(0);
+        } else {
+            crate::kernels::with_global_pool(|pool| match pool {
+                Some(pool) => pool.run(tasks, &task),
+                None => task(0),
+            });
+        }
+        spent.map(|a| Duration::from_nanos(a.into_inner()))
+    }
+
+    /// One chunk of `n = xyz.len()` seeds: SharedMLP 1 (gathered per-seed feature part plus the
+    /// per-sample xyz part), attention over each seed's samples, SharedMLP 2 and the max over
+    /// the samples into `b.vp`. `idx` and `local` are the chunk's cylinder rows; `fproj` is every
+    /// seed's feature part. Returns the time of the three stages.
+    fn group_chunk(
+        &self,
+        b: ChunkSlices<'_>,
+        xyz: &[[f32; 3]],
+        idx: &[u32],
+        local: &[f32],
+        fproj: &[f32],
+    ) -> [Duration; 3] {
+        let cfg = &self.cfg;
+        let (ns, g0, g1, d) = (
+            cfg.cylinder_samples,
+            cfg.group_mlp[0],
+            cfg.group_mlp[1],
+            cfg.attn16_dim(),
+        );
+        let p1 = cfg.group_mlp2[1];
+        let (n, cr) = (xyz.len(), idx.len());
+        let t0 = stage_clock();
+        // Layer0 = gathered per-seed feature part + per-sample xyz part, ReLU.
+        self.group0_xyz.forward(local, cr, b.hidden, false);
+        for (h, &k) in b.hidden[..cr * g0].chunks_exact_mut(g0).zip(idx) {
+            let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
+            for (hv, &fv) in h.iter_mut().zip(fp) {
+                *hv = (*hv + fv).max(0.0);
+            }
+        }
+        // Layer1 goes through `pool`, then into `grouped` next to the seed xyz.
+        self.group1.forward(b.hidden, cr, b.pool, true);
+        for (r, (gr, mr)) in b.grouped[..cr * d]
+            .chunks_exact_mut(d)
+            .zip(b.pool.chunks_exact(g1))
+            .enumerate()
+        {
+            gr[..g1].copy_from_slice(mr);
+            gr[g1..].copy_from_slice(&xyz[r / ns]);
+        }
+        let t1 = stage_clock();
+        let scratch = AttnScratch {
+            qkv: b.qkv,
+            ctx: b.ctx,
+            scores: b.scores,
+        };
+        self.attn16.forward(b.grouped, n, ns, scratch, b.attn16);
+        let t2 = stage_clock();
+        self.group2_0.forward(b.attn16, cr, b.hidden, true);
+        self.group2_1.forward(b.hidden, cr, b.pool, true);
+        for (out, samples) in
+            b.vp.chunks_exact_mut(p1)
+                .zip(b.pool[..cr * p1].chunks_exact(ns * p1))
+        {
+            out.copy_from_slice(&samples[..p1]);
+            for sample in samples.chunks_exact(p1).skip(1) {
+                for (o, &v) in out.iter_mut().zip(sample) {
+                    *o = o.max(v);
+                }
+            }
+        }
+        [t1 - t0, t2 - t1, stage_clock() - t2]
+    }
+}
+
+/// Seeds per task of the parallel cylinder query.
+const CYLINDER_TASK_SEEDS: usize = 32;
+
+/// A buffer pointer shared by the tasks of one dispatch (each writes its own range).
+struct SyncMut<T>(*mut T);
+// SAFETY: the tasks write disjoint ranges through it (see each use).
+unsafe impl<T> Sync for SyncMut<T> {}
+impl<T> SyncMut<T> {
+    fn get(&self) -> *mut T {
+        self.0
+    }
+    /// # Safety
+    /// `at..at + len` in bounds of the buffer, written by no one else while the slice lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice<'a>(&self, at: usize, len: usize) -> &'a mut [T] {
+        std::slice::from_raw_parts_mut(self.0.add(at), len)
+    }
+}
+
+/// The buffers of [`Heads::group_chunks`], shared by its tasks.
+struct ChunkBufs {
+    hidden: SyncMut<f32>,
+    grouped: SyncMut<f32>,
+    attn16: SyncMut<f32>,
+    qkv: SyncMut<f32>,
+    ctx: SyncMut<f32>,
+    pool: SyncMut<f32>,
+    scores: SyncMut<f32>,
+    vp: SyncMut<f32>,
+}
+
+/// One chunk's part of [`ChunkBufs`].
+struct ChunkSlices<'a> {
+    hidden: &'a mut [f32],
+    grouped: &'a mut [f32],
+    attn16: &'a mut [f32],
+    qkv: &'a mut [f32],
+    ctx: &'a mut [f32],
+    pool: &'a mut [f32],
+    scores: &'a mut [f32],
+    vp: &'a mut [f32],
+}
+
 /// Seeds per chunk of the grouping stages in the engine's workspace ([`HeadsWorkspace::chunked`]):
 /// 64 × 16 rows keep each layer's input and output in L2 and the buffers a few MB.
 pub const CHUNK_SEEDS: usize = 32;
 
 /// Every buffer of the heads, allocated once for `max_points` graspable rows and
 /// `cfg.num_seeds` seeds. Public fields hold the last run's results (first `seeds` rows valid);
-/// the per-sample ones (`hidden`, `grouped`, `attn16`) hold the last chunk of seeds only, which
-/// is all of them in a workspace from [`HeadsWorkspace::new`].
+/// the per-sample ones (`hidden`, `grouped`, `attn16`) hold every seed's rows in a workspace from
+/// [`HeadsWorkspace::new`], and only the last chunk of each thread (in its slot) in one from
+/// [`HeadsWorkspace::chunked`].
 pub struct HeadsWorkspace {
     max_points: usize,
     max_seeds: usize,
     chunk_seeds: usize,
+    /// Buffer slots of the grouping stages, one per thread (see [`Heads::group_chunks`]).
+    slots: usize,
+    /// The per-sample buffers hold every seed's rows (each chunk at its seeds' rows), else one
+    /// chunk per slot.
+    keep_all: bool,
     graspable_rows: usize,
     seeds: usize,
     /// `[max_points, 3]`: objectness logits 0, 1 and graspness.
@@ -565,17 +790,29 @@ pub struct HeadsWorkspace {
 impl HeadsWorkspace {
     /// Keeps every seed's per-sample intermediates (tests and the int8 error report read them).
     pub fn new(cfg: &ArchConfig, max_points: usize) -> Self {
-        Self::chunked(cfg, max_points, cfg.num_seeds)
+        Self::build(cfg, max_points, CHUNK_SEEDS, true)
     }
 
-    /// Runs the grouping stages `chunk_seeds` seeds at a time: same results as [`Self::new`],
-    /// per-sample buffers `chunk_seeds / num_seeds` the size.
+    /// Runs the grouping stages `chunk_seeds` seeds at a time (split between the threads
+    /// [`crate::kernels::threads`] gives now, each thread its own part): same results as
+    /// [`Self::new`], per-sample buffers `chunk_seeds / num_seeds` the size.
     pub fn chunked(cfg: &ArchConfig, max_points: usize, chunk_seeds: usize) -> Self {
+        Self::build(cfg, max_points, chunk_seeds, false)
+    }
+
+    fn build(cfg: &ArchConfig, max_points: usize, chunk_seeds: usize, keep_all: bool) -> Self {
         let m = cfg.num_seeds;
-        let c = chunk_seeds.clamp(1, m.max(1));
+        let slots = crate::kernels::threads().max(1);
+        let c = if keep_all {
+            chunk_seeds
+        } else {
+            chunk_seeds.div_ceil(slots)
+        }
+        .clamp(1, m.max(1));
         let ns = cfg.cylinder_samples;
         let rows = m * ns;
-        let crows = c * ns;
+        // Rows of the per-sample buffers: every seed's, or one chunk per slot.
+        let crows = if keep_all { rows } else { slots * c * ns };
         let d = cfg.attn16_dim();
         let t = cfg.token_dim;
         let z = |n: usize| vec![0f32; n];
@@ -583,6 +820,8 @@ impl HeadsWorkspace {
             max_points,
             max_seeds: m,
             chunk_seeds: c,
+            slots,
+            keep_all,
             graspable_rows: 0,
             seeds: 0,
             graspable: z(max_points * 3),
@@ -606,7 +845,7 @@ impl HeadsWorkspace {
             timings: STAGES.map(|s| (s, Duration::ZERO)),
             qkv: z((crows * 3 * d).max(m * 4 * 3 * t)),
             ctx: z((crows * d).max(m * 4 * t)),
-            scores: z(ns.max(4)),
+            scores: z(slots * ns.max(4)),
             pool: z(crows * cfg.group_mlp[1].max(cfg.group_mlp2[1])),
             token_rows: z(m * t),
         }
@@ -802,6 +1041,71 @@ mod tests {
         attend_parallel(&qkv, d, len, &mut [0f32; 16], &mut many);
         crate::kernels::set_threads(threads);
         assert_eq!(one, many);
+    }
+
+    /// The grouping chunks and the cylinder query spread over two threads give the one-thread
+    /// results bit for bit, f32 and int8, in a chunked workspace and in one that keeps every seed.
+    #[test]
+    fn heads_on_two_threads_equal_one_thread() {
+        let cfg = ArchConfig::edge();
+        let m = 3 * CHUNK_SEEDS + 5;
+        let xyz: Vec<[f32; 3]> = crate::golden::uniform(11, m * 3)
+            .chunks_exact(3)
+            .map(|c| {
+                [
+                    0.05 * c[0] as f32,
+                    0.05 * c[1] as f32,
+                    0.5 + 0.05 * c[2] as f32,
+                ]
+            })
+            .collect();
+        let feat: Vec<f32> = crate::golden::uniform(12, m * cfg.feat_dim)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let f32_heads = Heads::new(&cfg, &mut Hashed(3)).unwrap();
+        let i8_heads = Heads::new(&cfg, &mut crate::model_format::Quantized(Hashed(3))).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let threads = crate::kernels::threads();
+        for heads in [&f32_heads, &i8_heads] {
+            let mut outs = Vec::new();
+            for (t, keep) in [(1, false), (2, false), (2, true), (1, true)] {
+                crate::kernels::set_threads(t);
+                let mut ws = if keep {
+                    HeadsWorkspace::new(&cfg, 1)
+                } else {
+                    HeadsWorkspace::chunked(&cfg, 1, CHUNK_SEEDS)
+                };
+                heads.run_seeds(&mut ws, &xyz, &feat).unwrap();
+                let mut all = bits(
+                    &ws.cylinder_idx
+                        .iter()
+                        .map(|&i| i as f32)
+                        .collect::<Vec<_>>(),
+                );
+                for v in [
+                    &ws.local_xyz,
+                    &ws.vp_features,
+                    &ws.angle,
+                    &ws.depth,
+                    &ws.width,
+                    &ws.score,
+                ] {
+                    all.extend(bits(v));
+                }
+                if keep {
+                    let rows = m * cfg.cylinder_samples * cfg.attn16_dim();
+                    all.extend(bits(&ws.grouped[..rows]));
+                    all.extend(bits(&ws.attn16[..rows]));
+                }
+                outs.push(all);
+            }
+            assert_eq!(outs[0], outs[1], "chunked, 2 threads");
+            assert_eq!(outs[2], outs[3], "keep all, 2 threads");
+            let common = outs[0].len();
+            assert_eq!(outs[0], outs[2][..common], "keep all against chunked");
+        }
+        crate::kernels::set_threads(threads);
     }
 
     /// Deterministic pseudo-random weights for every layer.

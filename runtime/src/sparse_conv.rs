@@ -5,6 +5,7 @@
 //! weights and bias; 1×1 convolutions are [`crate::nn::Dense`].
 
 use crate::kernel_map::KernelMap;
+use crate::kernels::pool::ThreadPool;
 use crate::kernels::{PackedMatrix, QuantBuf, Weights};
 use crate::model_format::{FormatError, LayerKind, LayerSpec};
 
@@ -66,17 +67,12 @@ impl SparseConv {
         xq: &mut QuantBuf,
     ) {
         debug_assert_eq!(map.kvol(), self.w.len());
-        let y = &mut y[..n_out * self.cout];
         self.w[0].quantize_input(x, x.len() / self.cin, xq);
-        match map.identity_centre() {
-            Some(c) => self.w[c].matmul_quantized(x, xq, n_out, y, false),
-            None => y.fill(0.0),
-        }
-        for w in 0..map.kvol() {
-            let (inp, out) = map.pairs(w);
-            self.apply(w, x, inp, out, y, xq);
-        }
-        bias_relu(y, &self.bias, relu);
+        let pairs = |w: usize| map.pairs(w);
+        let flops = self.flops(map.len() + map.identity_centre().map_or(0, |_| n_out));
+        with_pool(flops, |pool| {
+            self.by_output(pool, &pairs, map.identity_centre(), x, xq, y, n_out, relu)
+        })
     }
 
     /// Transposed convolution along a stride-2 map, from its outputs (coarse rows of `x`, exactly
@@ -92,20 +88,185 @@ impl SparseConv {
         xq: &mut QuantBuf,
     ) {
         debug_assert_eq!(down.kvol(), self.w.len());
-        let y = &mut y[..n_fine * self.cout];
         self.w[0].quantize_input(x, x.len() / self.cin, xq);
-        y.fill(0.0);
-        for w in 0..down.kvol() {
+        let pairs = |w: usize| {
             let (fine, coarse) = down.pairs(w);
-            self.apply(w, x, coarse, fine, y, xq);
+            (coarse, fine)
+        };
+        with_pool(self.flops(down.len()), |pool| {
+            self.by_output(pool, &pairs, None, x, xq, y, n_fine, relu)
+        })
+    }
+
+    /// Flops of a convolution over `pairs` (input row, output row) pairs.
+    fn flops(&self, pairs: usize) -> u64 {
+        crate::kernels::gemm_flops(pairs, self.cin, self.cout)
+    }
+
+    /// The convolution over `pairs(w)` = (input rows, output rows) of every offset `w` (plus the
+    /// identity at offset `centre`), bias and ReLU, in one dispatch of `pool`: the output rows
+    /// are split into ranges and each task runs every offset for its range, so the threads meet
+    /// once per convolution instead of once per offset. Each offset's output rows are sorted
+    /// (kernel maps are built in output order), so its pairs for a range are one binary-searched
+    /// run. Every output row gets the same terms in the same order as on one thread
+    /// (centre, then offsets `0..kvol`): results are bit-identical whatever the split. A map
+    /// whose output rows are not sorted runs offset by offset instead (same results).
+    #[allow(clippy::too_many_arguments)]
+    fn by_output<'m>(
+        &self,
+        pool: Option<&ThreadPool>,
+        pairs: &(dyn Fn(usize) -> (&'m [u32], &'m [u32]) + Sync),
+        centre: Option<usize>,
+        x: &[f32],
+        xq: &QuantBuf,
+        y: &mut [f32],
+        n_out: usize,
+        relu: bool,
+    ) {
+        let c = self.cout;
+        let y = &mut y[..n_out * c];
+        let kvol = self.w.len();
+        if !(0..kvol).all(|w| is_sorted(pairs(w).1)) {
+            return self.by_offset(pool, pairs, centre, x, xq, y, relu);
+        }
+        let mut block = block_rows(c);
+        if let Some(p) = pool {
+            block = block.min(n_out.div_ceil(p.threads() * TASKS_PER_THREAD).max(1));
+        }
+        let tasks = n_out.div_ceil(block);
+        let out = SyncPtr(y.as_mut_ptr());
+        let task = |t: usize| {
+            let (o0, o1) = (t * block, ((t + 1) * block).min(n_out));
+            // SAFETY: task `t` alone writes rows o0..o1 of `y`, which outlives the dispatch.
+            let ys =
+                unsafe { std::slice::from_raw_parts_mut(out.get().add(o0 * c), (o1 - o0) * c) };
+            self.rows(pairs, centre, x, xq, ys, o0, o1, relu);
+        };
+        match pool {
+            Some(p) if tasks > 1 => p.run(tasks, &task),
+            _ => (0..tasks).for_each(task),
+        }
+    }
+
+    /// Output rows `o0..o1` (in `ys`, which starts at row `o0`) of [`Self::by_output`], on the
+    /// calling thread.
+    #[allow(clippy::too_many_arguments)]
+    fn rows<'m>(
+        &self,
+        pairs: &(dyn Fn(usize) -> (&'m [u32], &'m [u32]) + Sync),
+        centre: Option<usize>,
+        x: &[f32],
+        xq: &QuantBuf,
+        ys: &mut [f32],
+        o0: usize,
+        o1: usize,
+        relu: bool,
+    ) {
+        let mut ib = [0u32; CHUNK];
+        let mut ob = [0u32; CHUNK];
+        // The identity centre, as the plain GEMM `y = x · W` of these rows (a gather through
+        // the identity, so that the prequantised rows of `xq` are read at their own index).
+        ys.fill(0.0);
+        if let Some(w) = centre {
+            for a in (o0..o1).step_by(CHUNK) {
+                let n = CHUNK.min(o1 - a);
+                for (i, (iv, ov)) in ib[..n].iter_mut().zip(&mut ob[..n]).enumerate() {
+                    *iv = (a + i) as u32;
+                    *ov = (a - o0 + i) as u32;
+                }
+                self.w[w].gather_matmul_scatter_add_quantized_with(
+                    None,
+                    x,
+                    xq,
+                    &ib[..n],
+                    &ob[..n],
+                    ys,
+                );
+            }
+        }
+        for w in 0..self.w.len() {
+            let (inp, out) = pairs(w);
+            let lo = out.partition_point(|&o| (o as usize) < o0);
+            let hi = lo + out[lo..].partition_point(|&o| (o as usize) < o1);
+            for (i, o) in inp[lo..hi].chunks(CHUNK).zip(out[lo..hi].chunks(CHUNK)) {
+                for (b, &v) in ob.iter_mut().zip(o) {
+                    *b = v - o0 as u32;
+                }
+                self.w[w].gather_matmul_scatter_add_quantized_with(
+                    None,
+                    x,
+                    xq,
+                    i,
+                    &ob[..o.len()],
+                    ys,
+                );
+            }
+        }
+        bias_relu(ys, &self.bias, relu);
+    }
+
+    /// The convolution one offset at a time, each product split over `pool` by itself (the
+    /// kernels split a scatter by rows only where its output rows are strictly increasing).
+    #[allow(clippy::too_many_arguments)]
+    fn by_offset<'m>(
+        &self,
+        pool: Option<&ThreadPool>,
+        pairs: &(dyn Fn(usize) -> (&'m [u32], &'m [u32]) + Sync),
+        centre: Option<usize>,
+        x: &[f32],
+        xq: &QuantBuf,
+        y: &mut [f32],
+        relu: bool,
+    ) {
+        let n = y.len() / self.cout;
+        match centre {
+            Some(c) => self.w[c].matmul_quantized_with(pool, x, xq, n, y, false),
+            None => y.fill(0.0),
+        }
+        for w in 0..self.w.len() {
+            let (inp, out) = pairs(w);
+            for (i, o) in inp.chunks(CHUNK).zip(out.chunks(CHUNK)) {
+                self.w[w].gather_matmul_scatter_add_quantized_with(pool, x, xq, i, o, y);
+            }
         }
         bias_relu(y, &self.bias, relu);
     }
+}
 
-    fn apply(&self, w: usize, x: &[f32], inp: &[u32], out: &[u32], y: &mut [f32], xq: &QuantBuf) {
-        for (i, o) in inp.chunks(CHUNK).zip(out.chunks(CHUNK)) {
-            self.w[w].gather_matmul_scatter_add_quantized(x, xq, i, o, y);
-        }
+fn is_sorted(v: &[u32]) -> bool {
+    v.windows(2).all(|p| p[0] <= p[1])
+}
+
+/// Output-row tasks per thread of one convolution (a few, so that a thread descheduled on a
+/// busy machine does not hold up the whole layer).
+const TASKS_PER_THREAD: usize = 4;
+
+/// Output rows per task: at most 256 KB of output (`cout` floats a row), so a task's rows stay
+/// in L2 while it runs every offset over them.
+fn block_rows(cout: usize) -> usize {
+    ((256 << 10) / (4 * cout.max(1))).max(64)
+}
+
+/// Runs `f` on the kernels' global pool when a convolution of `flops` is worth splitting, else
+/// on the calling thread alone.
+fn with_pool<R>(flops: u64, f: impl FnOnce(Option<&ThreadPool>) -> R) -> R {
+    if flops < PAR_MIN_FLOPS {
+        f(None)
+    } else {
+        crate::kernels::with_global_pool(f)
+    }
+}
+
+/// Convolutions below this many flops run on the calling thread (a dispatch costs a few µs).
+const PAR_MIN_FLOPS: u64 = 1 << 22;
+
+/// The output pointer shared by the tasks of one dispatch (each writes its own rows).
+struct SyncPtr(*mut f32);
+// SAFETY: the tasks write disjoint rows through it.
+unsafe impl Sync for SyncPtr {}
+impl SyncPtr {
+    fn get(&self) -> *mut f32 {
+        self.0
     }
 }
 
@@ -195,23 +356,57 @@ impl OnesInputConv {
     pub fn forward(&self, map: &KernelMap, y: &mut [f32], n_out: usize, relu: bool) {
         let c = self.cout;
         let y = &mut y[..n_out * c];
+        let sorted = (0..map.kvol()).all(|w| is_sorted(map.pairs(w).1));
+        // Each output row costs about one add of `cout` floats per pair.
+        let work = (map.len() + n_out) as u64 * c as u64;
+        if !sorted || work < PAR_MIN_FLOPS {
+            return self.range(map, y, None, relu);
+        }
+        crate::kernels::with_global_pool(|pool| {
+            let Some(pool) = pool else {
+                return self.range(map, y, None, relu);
+            };
+            let tasks = pool.threads() * TASKS_PER_THREAD;
+            let out = SyncPtr(y.as_mut_ptr());
+            pool.run(tasks, &|t| {
+                let (o0, o1) = (t * n_out / tasks, (t + 1) * n_out / tasks);
+                // SAFETY: task `t` alone writes rows o0..o1 of `y`, which outlives `run`.
+                let ys =
+                    unsafe { std::slice::from_raw_parts_mut(out.get().add(o0 * c), (o1 - o0) * c) };
+                self.range(map, ys, Some((o0, o1)), relu);
+            });
+        })
+    }
+
+    /// Output rows `o0..o1` (in `ys`, which starts at row `o0`; `None`: every row): the centre's
+    /// row, then every offset's in order, then bias and ReLU, whatever the split (bit-identical
+    /// results). A range needs each offset's output rows sorted.
+    fn range(&self, map: &KernelMap, ys: &mut [f32], range: Option<(usize, usize)>, relu: bool) {
+        let c = self.cout;
         match map.identity_centre() {
-            Some(w) => y
+            Some(w) => ys
                 .chunks_exact_mut(c)
                 .for_each(|r| r.copy_from_slice(&self.rows[w * c..(w + 1) * c])),
-            None => y.fill(0.0),
+            None => ys.fill(0.0),
         }
         for w in 0..map.kvol() {
             let row = &self.rows[w * c..(w + 1) * c];
-            for &o in map.pairs(w).1 {
-                let o = o as usize;
-                y[o * c..(o + 1) * c]
+            let mut out = map.pairs(w).1;
+            let o0 = range.map_or(0, |(o0, o1)| {
+                let lo = out.partition_point(|&o| (o as usize) < o0);
+                let hi = lo + out[lo..].partition_point(|&o| (o as usize) < o1);
+                out = &out[lo..hi];
+                o0
+            });
+            for &o in out {
+                let o = o as usize - o0;
+                ys[o * c..(o + 1) * c]
                     .iter_mut()
                     .zip(row)
                     .for_each(|(v, r)| *v += r);
             }
         }
-        bias_relu(y, &self.bias, relu);
+        bias_relu(ys, &self.bias, relu);
     }
 }
 
@@ -442,6 +637,32 @@ mod tests {
         close(&a, &b);
     }
 
+    /// The stem's convolution split into output-row ranges gives the whole-range result bit
+    /// for bit.
+    #[test]
+    fn ones_input_conv_row_ranges_are_bit_identical() {
+        let mut h = CoordHierarchy::new(1, 400, &[(0, 3)]);
+        h.build(&coords()).unwrap();
+        let (n, cout) = (h.level(0).len(), 19);
+        let s = spec(LayerKind::Sparse { k: 3, stride: 1 }, 1, cout);
+        let conv = OnesInputConv::new(
+            &s,
+            &Weights::F32(rand_vec(27 * cout, 42)),
+            rand_vec(cout, 43),
+        )
+        .unwrap();
+        let map = h.submanifold(0, 3);
+        let mut whole = vec![0f32; n * cout];
+        conv.range(map, &mut whole, None, true);
+        let mut split = vec![f32::NAN; n * cout];
+        let cuts = [0, 1, 57, 58, 200, n];
+        for r in cuts.windows(2) {
+            let ys = &mut split[r[0] * cout..r[1] * cout];
+            conv.range(map, ys, Some((r[0], r[1])), true);
+        }
+        assert_eq!(bits(&whole), bits(&split));
+    }
+
     /// int8 layers quantise their input once; the result is bit-identical to quantising the
     /// gathered rows at every offset (each offset's product run alone, on the fly).
     #[test]
@@ -486,6 +707,114 @@ mod tests {
         let mut y2 = vec![0f32; n * cout];
         conv.forward(map, &x, &mut y2, n, false, &mut small);
         assert_eq!(y2, want);
+    }
+
+    /// The reference order of the convolution: centre GEMM, then every offset's scatter-add
+    /// over all rows (what `forward` computed before it split the output rows).
+    fn per_offset(conv: &SparseConv, map: &KernelMap, x: &[f32], n_out: usize) -> Vec<f32> {
+        let mut y = vec![0f32; n_out * conv.cout];
+        if let Some(c) = map.identity_centre() {
+            conv.w[c].matmul(x, n_out, &mut y, false);
+        }
+        for w in 0..map.kvol() {
+            let (i, o) = map.pairs(w);
+            conv.w[w].gather_matmul_scatter_add(x, i, o, &mut y, &mut []);
+        }
+        bias_relu(&mut y, &conv.bias, true);
+        y
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// One dispatch per convolution over output-row ranges gives the per-offset result bit for
+    /// bit, on one thread and on two, for f32 and int8, submanifold, stride-2 and transposed maps.
+    #[test]
+    fn output_row_split_is_bit_identical_to_per_offset() {
+        let input = coords();
+        let mut h = CoordHierarchy::new(3, 400, &[(0, 3), (1, 3)]);
+        h.build(&input).unwrap();
+        let pool = ThreadPool::new(2);
+        // Wide enough that 64-row blocks give several tasks on 300 rows.
+        let (cin, cout) = (9, 1100);
+        for int8 in [false, true] {
+            let make = |kind, kvol: usize, seed| {
+                let v = rand_vec(kvol * cin * cout, seed);
+                let w = if int8 {
+                    Weights::I8 {
+                        q: v.iter().map(|a| (a * 127.0) as i8).collect(),
+                        scale: rand_vec(cout, seed + 1)
+                            .iter()
+                            .map(|a| 0.01 + a.abs() * 0.01)
+                            .collect(),
+                    }
+                } else {
+                    Weights::F32(v)
+                };
+                SparseConv::new(&spec(kind, cin, cout), &w, rand_vec(cout, seed + 2)).unwrap()
+            };
+            let sub = make(LayerKind::Sparse { k: 3, stride: 1 }, 27, 60);
+            let down = make(LayerKind::Sparse { k: 2, stride: 2 }, 8, 70);
+            let up = make(LayerKind::SparseTransposed, 8, 80);
+            let mut xq = QuantBuf::new(400, cin);
+            for l in 0..2 {
+                let (fine, coarse) = (h.level(l).len(), h.level(l + 1).len());
+                let x = rand_vec(fine * cin, 90 + l as u64);
+                let xc = rand_vec(coarse * cin, 95 + l as u64);
+                let cases: [(&SparseConv, &KernelMap, &[f32], usize, bool); 3] = [
+                    (&sub, h.submanifold(l, 3), &x, fine, false),
+                    (&down, h.down(l), &x, coarse, false),
+                    (&up, h.down(l), &xc, fine, true),
+                ];
+                for (conv, map, x, n, transposed) in cases {
+                    let want = if transposed {
+                        // The transposed map is the down map with roles swapped.
+                        let mut y = vec![0f32; n * cout];
+                        for w in 0..8 {
+                            let (f, c) = map.pairs(w);
+                            conv.w[w].gather_matmul_scatter_add(x, c, f, &mut y, &mut []);
+                        }
+                        bias_relu(&mut y, &conv.bias, true);
+                        y
+                    } else {
+                        per_offset(conv, map, x, n)
+                    };
+                    let outs = |w| {
+                        if transposed {
+                            map.pairs(w).0
+                        } else {
+                            map.pairs(w).1
+                        }
+                    };
+                    assert!(
+                        (0..map.kvol()).all(|w| is_sorted(outs(w))),
+                        "not the split path"
+                    );
+                    for p in [None, Some(&pool)] {
+                        conv.w[0].quantize_input(x, x.len() / cin, &mut xq);
+                        let mut y = vec![f32::NAN; n * cout];
+                        if transposed {
+                            let pairs = |w: usize| {
+                                let (f, c) = map.pairs(w);
+                                (c, f)
+                            };
+                            conv.by_output(p, &pairs, None, x, &xq, &mut y, n, true);
+                        } else {
+                            let pairs = |w: usize| map.pairs(w);
+                            let c = map.identity_centre();
+                            conv.by_output(p, &pairs, c, x, &xq, &mut y, n, true);
+                        }
+                        assert_eq!(
+                            bits(&y),
+                            bits(&want),
+                            "int8 {int8} level {l} pool {}",
+                            p.is_some()
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
