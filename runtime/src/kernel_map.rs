@@ -24,6 +24,9 @@ use crate::voxel::{in_range, pack, pack_offset, unpack, VoxelError};
 /// workspace at 5 mm is 4.8 M cells. Sets whose padded box is larger use merge joins.
 const GRID_CELLS: usize = 1 << 23;
 
+/// Largest kernel whose offsets the grid search keeps on the stack (half of 7³).
+const MAX_HALF: usize = 7 * 7 * 7 / 2;
+
 /// The offset of weight index `w` of a kernel of size `k` at tensor stride `s` (ME's order).
 pub fn kernel_offset(w: usize, k: usize, s: i32) -> [i32; 3] {
     let i = [w % k, (w / k) % k, w / (k * k)];
@@ -127,21 +130,71 @@ impl KernelMap {
     }
 
     /// The same map through a filled [`Grid`] of the set (one lookup per voxel and offset).
+    /// Voxel-major, so one voxel's neighbourhood is a few cache lines that the next voxel
+    /// reuses; each searched offset gets a region of `n` pairs written branch-free (the cursor
+    /// advances only on a hit), then the regions are packed together. Within an offset the
+    /// output rows ascend, as the merge join gives them.
     fn build_submanifold_grid(&mut self, grid: &Grid, k: usize) {
         debug_assert!(k % 2 == 1 && self.kvol == k * k * k);
         self.reset(true);
-        for w in 0..self.kvol / 2 {
-            let off = grid.offset(kernel_offset(w, k, 1));
-            for (i, &c) in grid.cell.iter().enumerate() {
-                let j = grid.cells[(c as i64 + off) as usize];
-                if j != 0 {
-                    self.inp.push(j - 1);
-                    self.out.push(i as u32);
-                }
+        let n = grid.cell.len();
+        let half = self.kvol / 2;
+        let mut off = [0i64; MAX_HALF];
+        let mut cur = [0usize; MAX_HALF];
+        for w in 0..half {
+            off[w] = grid.offset(kernel_offset(w, k, 1));
+            cur[w] = w * n;
+        }
+        let (off, cur) = (&off[..half], &mut cur[..half]);
+        self.inp.resize(half * n, 0);
+        self.out.resize(half * n, 0);
+        let (inp, out, cells) = (&mut self.inp[..], &mut self.out[..], &grid.cells[..]);
+        for (i, &c) in grid.cell.iter().enumerate() {
+            for (&o, at) in off.iter().zip(cur.iter_mut()) {
+                let j = cells[(c as i64 + o) as usize];
+                inp[*at] = j.wrapping_sub(1);
+                out[*at] = i as u32;
+                *at += (j != 0) as usize;
+            }
+        }
+        let mut end = 0;
+        for (w, &at) in cur.iter().enumerate() {
+            let r = w * n..at;
+            let len = r.len();
+            self.inp.copy_within(r.clone(), end);
+            self.out.copy_within(r, end);
+            end += len;
+            self.start.push(end);
+        }
+        self.inp.truncate(end);
+        self.out.truncate(end);
+        self.mirror();
+    }
+
+    /// The map of kernel `k` from the map `big` of a larger odd kernel on the same set: each
+    /// offset of `k` is an offset of `big`, with the same pairs in the same order.
+    fn build_submanifold_from(&mut self, big: &KernelMap, k: usize, kbig: usize) {
+        debug_assert!(k % 2 == 1 && kbig > k && big.kvol == kbig * kbig * kbig);
+        self.reset(true);
+        let shift = (kbig - k) / 2;
+        for w in 0..self.kvol {
+            if w != self.kvol / 2 {
+                let [x, y, z] = [w % k, (w / k) % k, w / (k * k)].map(|v| v + shift);
+                let (i, o) = big.pairs(x + kbig * y + kbig * kbig * z);
+                self.inp.extend_from_slice(i);
+                self.out.extend_from_slice(o);
             }
             self.close_segment();
         }
-        self.mirror();
+    }
+
+    /// A copy of `src` (same kernel) in this map's buffers.
+    fn clone_from_map(&mut self, src: &KernelMap) {
+        self.reset(src.identity_centre);
+        self.start.clear();
+        self.start.extend_from_slice(&src.start);
+        self.inp.extend_from_slice(&src.inp);
+        self.out.extend_from_slice(&src.out);
     }
 
     /// Closes the implicit identity centre and fills the offsets after it as mirrors of those
@@ -184,30 +237,95 @@ impl Grid {
     /// Writes `set` into the grid with `pad` empty cells around its box; false (grid untouched)
     /// when the box does not fit.
     fn fill(&mut self, set: &CoordSet, pad: i32) -> bool {
-        if set.is_empty() {
+        let Some((lo, dims)) = Self::frame(&set.coords, set.stride.trailing_zeros(), pad) else {
+            return false;
+        };
+        if dims.iter().map(|&d| d as i128).product::<i128>() > self.cells.len() as i128 {
             return false;
         }
-        let s = set.stride;
+        let sh = set.stride.trailing_zeros();
+        self.sy = dims[0];
+        self.sz = dims[0] * dims[1];
+        self.cell.clear();
+        for (i, c) in set.coords.iter().enumerate() {
+            let idx = self.index(*c, sh, lo, pad);
+            self.cells[idx] = i as u32 + 1;
+            self.cell.push(idx as u32);
+        }
+        true
+    }
+
+    /// Box corner and padded dimensions of `coords` in units of `1 << sh` (None when empty).
+    fn frame(coords: &[[i32; 3]], sh: u32, pad: i32) -> Option<([i32; 3], [i64; 3])> {
+        if coords.is_empty() {
+            return None;
+        }
         let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
-        for c in &set.coords {
+        for c in coords {
             for a in 0..3 {
-                lo[a] = lo[a].min(c[a] / s);
-                hi[a] = hi[a].max(c[a] / s);
+                lo[a] = lo[a].min(c[a] >> sh);
+                hi[a] = hi[a].max(c[a] >> sh);
             }
         }
-        let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64) + 1 + 2 * pad as i64);
-        if dims.iter().map(|&d| d as i128).product::<i128>() > self.cells.len() as i128 {
+        Some((
+            lo,
+            [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64) + 1 + 2 * pad as i64),
+        ))
+    }
+
+    #[inline]
+    fn index(&self, c: [i32; 3], sh: u32, lo: [i32; 3], pad: i32) -> usize {
+        let r = [0, 1, 2].map(|a| ((c[a] >> sh) - lo[a] + pad) as i64);
+        (r[0] + r[1] * self.sy + r[2] * self.sz) as usize
+    }
+
+    /// The stride-2 coarse set of `fine` in key order, and each fine row's coarse row, by
+    /// marking the coarse cells and reading the box back in order (which is key order); false
+    /// (nothing written) when the box is too large for the grid or for a cheap scan.
+    fn down(&mut self, fine: &CoordSet, coarse: &mut CoordSet, parent: &mut [u32]) -> bool {
+        let sh = fine.stride.trailing_zeros() + 1;
+        let Some((lo, dims)) = Self::frame(&fine.coords, sh, 0) else {
+            return false;
+        };
+        let cells = dims.iter().map(|&d| d as i128).product::<i128>();
+        if cells > self.cells.len() as i128 || cells > 64 * fine.len() as i128 + 4096 {
             return false;
         }
         self.sy = dims[0];
         self.sz = dims[0] * dims[1];
         self.cell.clear();
-        for (i, c) in set.coords.iter().enumerate() {
-            let r = [0, 1, 2].map(|a| (c[a] / s - lo[a] + pad) as i64);
-            let idx = (r[0] + r[1] * self.sy + r[2] * self.sz) as usize;
-            self.cells[idx] = i as u32 + 1;
+        for c in &fine.coords {
+            let idx = self.index(*c, sh, lo, 0);
+            self.cells[idx] = 1;
             self.cell.push(idx as u32);
         }
+        let s2 = 1i32 << sh;
+        let (nx, ny) = (dims[0] as usize, dims[1] as usize);
+        const CHUNK: usize = 16;
+        let box_cells = &mut self.cells[..cells as usize];
+        for (c0, chunk) in box_cells.chunks_mut(CHUNK).enumerate() {
+            if chunk.iter().all(|&v| v == 0) {
+                continue;
+            }
+            for (j, v) in chunk.iter_mut().enumerate() {
+                if *v != 0 {
+                    let idx = c0 * CHUNK + j;
+                    let (x, y, z) = (idx % nx, (idx / nx) % ny, idx / (nx * ny));
+                    let c = [
+                        (lo[0] + x as i32) * s2,
+                        (lo[1] + y as i32) * s2,
+                        (lo[2] + z as i32) * s2,
+                    ];
+                    coarse.coords.push(c);
+                    coarse.keys.push(pack(c));
+                    *v = coarse.keys.len() as u32;
+                }
+            }
+        }
+        for (p, &idx) in parent.iter_mut().zip(&self.cell) {
+            *p = self.cells[idx as usize] - 1;
+        }
+        self.clear();
         true
     }
 
@@ -360,23 +478,43 @@ impl CoordHierarchy {
                 &mut self.down[l],
                 &mut self.tmp,
                 &mut self.parent,
+                &mut self.grid,
             );
         }
         for l in 0..self.levels.len() {
             let set = &self.levels[l];
-            let Some(pad) = self.subm.iter().filter(|m| m.0 == l).map(|m| m.1 / 2).max() else {
+            // The largest kernel of the level is searched; smaller ones copy its offsets.
+            let Some(big) = (0..self.subm.len())
+                .filter(|&m| self.subm[m].0 == l)
+                .max_by_key(|&m| self.subm[m].1)
+            else {
                 continue;
             };
-            let gridded = self.grid.fill(set, pad as i32);
-            for (_, k, map) in self.subm.iter_mut().filter(|m| m.0 == l) {
-                if gridded {
-                    map.build_submanifold_grid(&self.grid, *k);
-                } else {
-                    map.build_submanifold_merge(&set.keys, *k, set.stride);
-                }
-            }
-            if gridded {
+            let kbig = self.subm[big].1;
+            if kbig * kbig * kbig / 2 <= MAX_HALF && self.grid.fill(set, (kbig / 2) as i32) {
+                self.subm[big].2.build_submanifold_grid(&self.grid, kbig);
                 self.grid.clear();
+            } else {
+                self.subm[big]
+                    .2
+                    .build_submanifold_merge(&set.keys, kbig, set.stride);
+            }
+            for m in 0..self.subm.len() {
+                let (ml, k) = (self.subm[m].0, self.subm[m].1);
+                if m == big || ml != l {
+                    continue;
+                }
+                let (a, b) = self.subm.split_at_mut(m.max(big));
+                let (dst, src) = if m < big {
+                    (&mut a[m].2, &b[0].2)
+                } else {
+                    (&mut b[0].2, &a[big].2)
+                };
+                if k == kbig {
+                    dst.clone_from_map(src);
+                } else {
+                    dst.build_submanifold_from(src, k, kbig);
+                }
             }
         }
         Ok(())
@@ -407,40 +545,45 @@ impl CoordHierarchy {
     }
 }
 
-/// Builds the stride-2 coarse set of `fine` and the map between them.
+/// Builds the stride-2 coarse set of `fine` and the map between them. The coarse set comes
+/// from marking its cells in the dense grid and reading them back in key order, or, when its
+/// box is too large for that to be cheap, from sorting the coarse keys.
 fn build_down(
     fine: &CoordSet,
     coarse: &mut CoordSet,
     map: &mut KernelMap,
     tmp: &mut Vec<(u64, u32)>,
     parent: &mut Vec<u32>,
+    grid: &mut Grid,
 ) {
-    let s = fine.stride;
-    let s2 = 2 * s;
-    let floor = |c: [i32; 3]| c.map(|v| v.div_euclid(s2) * s2);
-    tmp.clear();
-    tmp.extend(
-        fine.coords
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| (pack(floor(c)), i as u32)),
-    );
-    tmp.sort_unstable();
+    // Strides are powers of two and coordinates multiples of them: shifts floor exactly
+    // (arithmetic shifts round towards −∞, as `div_euclid` does).
+    let l = fine.stride.trailing_zeros();
+    let floor = |c: [i32; 3]| c.map(|v| (v >> (l + 1)) << (l + 1));
     coarse.keys.clear();
     coarse.coords.clear();
     parent.clear();
     parent.resize(fine.len(), 0);
-    for &(k, i) in tmp.iter() {
-        if coarse.keys.last() != Some(&k) {
-            coarse.keys.push(k);
-            coarse.coords.push(unpack(k));
+    if !grid.down(fine, coarse, parent) {
+        tmp.clear();
+        tmp.extend(
+            fine.coords
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (pack(floor(c)), i as u32)),
+        );
+        tmp.sort_unstable();
+        for &(k, i) in tmp.iter() {
+            if coarse.keys.last() != Some(&k) {
+                coarse.keys.push(k);
+                coarse.coords.push(unpack(k));
+            }
+            parent[i as usize] = (coarse.keys.len() - 1) as u32;
         }
-        parent[i as usize] = (coarse.keys.len() - 1) as u32;
     }
     // Counting sort of the fine rows by their offset index, fine rows ascending in each.
     let delta = |c: [i32; 3]| {
-        let p = floor(c);
-        let d = [0, 1, 2].map(|a| ((c[a] - p[a]) / s) as usize);
+        let d = c.map(|v| ((v >> l) & 1) as usize);
         d[0] + 2 * d[1] + 4 * d[2]
     };
     let mut start = [0usize; 9];
@@ -543,6 +686,14 @@ pub(crate) mod tests {
         for (l, k) in subm {
             let (a, b) = (g.submanifold(l, k), m.submanifold(l, k));
             assert!(!a.is_empty());
+            assert_eq!((&a.start, &a.inp, &a.out), (&b.start, &b.inp, &b.out));
+        }
+        // The coarse sets and stride-2 maps too (marked in the grid / sorted).
+        for l in 0..3 {
+            assert_eq!(g.level(l).keys(), m.level(l).keys(), "level {l}");
+        }
+        for l in 0..2 {
+            let (a, b) = (g.down(l), m.down(l));
             assert_eq!((&a.start, &a.inp, &a.out), (&b.start, &b.inp, &b.out));
         }
         // The grid is left clean for the next frame.
