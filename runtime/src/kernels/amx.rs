@@ -10,7 +10,7 @@
 //!
 //! The instructions are written with `asm!` (the AMX intrinsics are not stable Rust). Tile
 //! registers are invisible to the compiler and nothing else in the process uses them; each
-//! GEMM loads the tile configuration once ([`I8Kernel::begin`]). Linux hands AMX state to a
+//! thread loads the tile configuration once, before its first GEMM ([`I8Kernel::begin`]). Linux hands AMX state to a
 //! process only after `arch_prctl(ARCH_REQ_XCOMP_PERM)`, which [`available`] requests.
 
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
@@ -127,7 +127,15 @@ impl I8Kernel for AmxI8 {
     const KPAD: usize = 64;
 
     unsafe fn begin() {
-        asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+        // `ldtilecfg` costs a few hundred cycles and the configuration is per-thread state
+        // that nothing else changes: load it once per thread.
+        thread_local!(static CONFIGURED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) });
+        CONFIGURED.with(|c| {
+            if !c.get() {
+                asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                c.set(true);
+            }
+        });
     }
 
     unsafe fn tile(
