@@ -29,9 +29,68 @@ impl Dense {
 
     /// `y[rows, cout] = x[rows, cin] · W + b`, then ReLU when `relu`.
     pub fn forward(&self, x: &[f32], rows: usize, y: &mut [f32], relu: bool) {
+        let ci = self.cin();
+        assert!(x.len() >= rows * ci, "x holds fewer than rows*cin values");
+        self.by_rows(rows, y, relu, &|r0, r1, ys| {
+            self.w
+                .matmul_with(None, &x[r0 * ci..r1 * ci], r1 - r0, ys, false)
+        });
+    }
+
+    /// Rows `0..rows` of `y` from `part(r0, r1, y rows r0..r1)`, a product on the calling thread,
+    /// then bias and ReLU: large layers split the rows over the kernels' pool, so that each
+    /// thread adds the bias to its rows while they are in cache (one dispatch instead of a
+    /// split product followed by a single-threaded pass over the output). Each row is computed
+    /// the same way whatever the split: bit-identical results.
+    fn by_rows(
+        &self,
+        rows: usize,
+        y: &mut [f32],
+        relu: bool,
+        part: &(dyn Fn(usize, usize, &mut [f32]) + Sync),
+    ) {
         let n = self.cout();
-        self.w.matmul(x, rows, y, false);
-        add_bias(&mut y[..rows * n], &self.b, relu);
+        let y = &mut y[..rows * n];
+        let whole = |y: &mut [f32]| {
+            part(0, rows, y);
+            add_bias(y, &self.b, relu);
+        };
+        if self.w.flops(rows) < PAR_MIN_FLOPS {
+            return whole(y);
+        }
+        crate::kernels::with_global_pool(|pool| {
+            let Some(pool) = pool else {
+                return whole(y);
+            };
+            // A few tasks per thread, on whole row blocks of the micro-kernels.
+            let tasks = (pool.threads() * 4).min(rows.div_ceil(ROW_ALIGN));
+            let per = rows.div_ceil(tasks).div_ceil(ROW_ALIGN) * ROW_ALIGN;
+            let tasks = rows.div_ceil(per);
+            let out = SyncPtr(y.as_mut_ptr());
+            pool.run(tasks, &|t| {
+                let (r0, r1) = (t * per, ((t + 1) * per).min(rows));
+                // SAFETY: task `t` alone writes rows r0..r1 of `y`, which outlives `run`.
+                let ys =
+                    unsafe { std::slice::from_raw_parts_mut(out.get().add(r0 * n), (r1 - r0) * n) };
+                part(r0, r1, ys);
+                add_bias(ys, &self.b, relu);
+            });
+        })
+    }
+}
+
+/// Layers below this many flops run on the calling thread (a dispatch costs a few µs).
+const PAR_MIN_FLOPS: u64 = 1 << 22;
+/// Row ranges of a split layer start at multiples of this (the micro-kernels' row blocks).
+const ROW_ALIGN: usize = 48;
+
+/// The output pointer shared by the tasks of one dispatch (each writes its own rows).
+struct SyncPtr(*mut f32);
+// SAFETY: the tasks write disjoint rows through it.
+unsafe impl Sync for SyncPtr {}
+impl SyncPtr {
+    fn get(&self) -> *mut f32 {
+        self.0
     }
 }
 
@@ -52,8 +111,10 @@ impl Dense {
 
     /// `y[i] = x[idx[i]] · W + b` (then ReLU when `relu`): the layer on gathered rows.
     pub fn forward_gather(&self, x: &[f32], idx: &[u32], y: &mut [f32], relu: bool) {
-        self.w.gather_matmul(x, idx, y, false);
-        add_bias(&mut y[..idx.len() * self.cout()], &self.b, relu);
+        // Inside a pool task the product finds the pool busy and stays on the calling thread.
+        self.by_rows(idx.len(), y, relu, &|r0, r1, ys| {
+            self.w.gather_matmul(x, &idx[r0..r1], ys, false)
+        });
     }
 }
 
@@ -155,4 +216,44 @@ pub fn fold_batch_norm(
             ((b0 - mean[o] as f64) * scale[o] + beta[o] as f64) as f32
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A layer split over two threads (bias added per task) gives the one-thread result bit
+    /// for bit, f32 and int8, dense and gathered rows.
+    #[test]
+    fn dense_on_two_threads_equals_one_thread() {
+        let (rows, cin, cout) = (1001, 67, 131);
+        let u = |seed, n| -> Vec<f32> {
+            crate::golden::uniform(seed, n)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
+        };
+        let x = u(1, rows * cin);
+        let w = u(2, cin * cout);
+        let q = Weights::I8 {
+            q: w.iter().map(|v| (v * 127.0) as i8).collect(),
+            scale: u(3, cout).iter().map(|v| 0.01 + 0.01 * v.abs()).collect(),
+        };
+        let idx: Vec<u32> = (0..rows as u32).map(|i| (i * 7919) % rows as u32).collect();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let threads = crate::kernels::threads();
+        for weights in [Weights::F32(w.clone()), q] {
+            let d = Dense::new(cin, cout, &weights, u(4, cout));
+            let mut outs = Vec::new();
+            for t in [1, 2] {
+                crate::kernels::set_threads(t);
+                let (mut a, mut b) = (vec![f32::NAN; rows * cout], vec![f32::NAN; rows * cout]);
+                d.forward(&x, rows, &mut a, true);
+                d.forward_gather(&x, &idx, &mut b, false);
+                outs.push((bits(&a), bits(&b)));
+            }
+            assert_eq!(outs[0], outs[1]);
+        }
+        crate::kernels::set_threads(threads);
+    }
 }
