@@ -233,8 +233,16 @@ impl SparseConv {
     }
 }
 
+/// Whether `v` never decreases; branch-free over blocks, so the compiler vectorises it (it
+/// runs over every pair of a map before each convolution).
 fn is_sorted(v: &[u32]) -> bool {
-    v.windows(2).all(|p| p[0] <= p[1])
+    if v.len() < 2 {
+        return true;
+    }
+    let (a, b) = (&v[..v.len() - 1], &v[1..]);
+    a.chunks(256)
+        .zip(b.chunks(256))
+        .all(|(a, b)| a.iter().zip(b).fold(0u32, |d, (x, y)| d | (x > y) as u32) == 0)
 }
 
 /// Output-row tasks per thread of one convolution (a few, so that a thread descheduled on a
@@ -356,10 +364,12 @@ impl OnesInputConv {
     pub fn forward(&self, map: &KernelMap, y: &mut [f32], n_out: usize, relu: bool) {
         let c = self.cout;
         let y = &mut y[..n_out * c];
-        let sorted = (0..map.kvol()).all(|w| is_sorted(map.pairs(w).1));
         // Each output row costs about one add of `cout` floats per pair.
         let work = (map.len() + n_out) as u64 * c as u64;
-        if !sorted || work < PAR_MIN_FLOPS {
+        if crate::kernels::threads() < 2
+            || work < PAR_MIN_FLOPS
+            || !(0..map.kvol()).all(|w| is_sorted(map.pairs(w).1))
+        {
             return self.range(map, y, None, relu);
         }
         crate::kernels::with_global_pool(|pool| {
@@ -635,6 +645,18 @@ mod tests {
         general.forward(map, &vec![1.0; n * cin], &mut a, n, true, &mut scratch);
         ones.forward(map, &mut b, n, true);
         close(&a, &b);
+    }
+
+    #[test]
+    fn is_sorted_finds_any_descent() {
+        assert!(is_sorted(&[]) && is_sorted(&[5]) && is_sorted(&[1, 1, 2]));
+        let mut v: Vec<u32> = (0..1000).collect();
+        assert!(is_sorted(&v));
+        for i in [1, 255, 256, 257, 999] {
+            v.swap(i - 1, i);
+            assert!(!is_sorted(&v), "swap at {i}");
+            v.swap(i - 1, i);
+        }
     }
 
     /// The stem's convolution split into output-row ranges gives the whole-range result bit
