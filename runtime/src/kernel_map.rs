@@ -146,28 +146,40 @@ impl KernelMap {
             cur[w] = w * n;
         }
         let (off, cur) = (&off[..half], &mut cur[..half]);
-        self.inp.resize(half * n, 0);
-        self.out.resize(half * n, 0);
-        let (inp, out, cells) = (&mut self.inp[..], &mut self.out[..], &grid.cells[..]);
+        // The regions are written into the reserved capacity without zeroing it first (the
+        // whole `half · n` would be written twice otherwise); only written pairs become part
+        // of the vectors.
+        assert!(self.inp.capacity() >= half * n && self.out.capacity() >= half * n);
+        let inp = self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32;
+        let out = self.out.spare_capacity_mut().as_mut_ptr() as *mut u32;
+        let cells = &grid.cells[..];
         for (i, &c) in grid.cell.iter().enumerate() {
             for (&o, at) in off.iter().zip(cur.iter_mut()) {
                 let j = cells[(c as i64 + o) as usize];
-                inp[*at] = j.wrapping_sub(1);
-                out[*at] = i as u32;
+                // SAFETY: `*at` stays inside region w, `[w·n, w·n + i]`, within the capacity.
+                unsafe {
+                    *inp.add(*at) = j.wrapping_sub(1);
+                    *out.add(*at) = i as u32;
+                }
                 *at += (j != 0) as usize;
             }
         }
         let mut end = 0;
         for (w, &at) in cur.iter().enumerate() {
-            let r = w * n..at;
-            let len = r.len();
-            self.inp.copy_within(r.clone(), end);
-            self.out.copy_within(r, end);
+            let len = at - w * n;
+            // SAFETY: both ranges lie in the capacity; `end <= w·n`, `copy` allows overlap.
+            unsafe {
+                std::ptr::copy(inp.add(w * n), inp.add(end), len);
+                std::ptr::copy(out.add(w * n), out.add(end), len);
+            }
             end += len;
             self.start.push(end);
         }
-        self.inp.truncate(end);
-        self.out.truncate(end);
+        // SAFETY: the first `end` elements were written above (the vectors were empty).
+        unsafe {
+            self.inp.set_len(end);
+            self.out.set_len(end);
+        }
         self.mirror();
     }
 
