@@ -15,6 +15,7 @@ use crate::decode;
 use crate::fps::{Fps, Seeds};
 use crate::grasp::Grasp;
 use crate::heads::{Heads, HeadsWorkspace, CHUNK_SEEDS};
+use crate::input::CropMask;
 use crate::model_format::{ArchConfig, FormatError, Model};
 use crate::nms::{self, NmsParams};
 use crate::rng::SplitMix64;
@@ -134,6 +135,8 @@ pub struct Engine {
     collision: CollisionDetector,
     /// Cropped input (`max_input_points`), filled only for the collision filter.
     cropped: Vec<[f32; 3]>,
+    /// Which input points the crop keeps (one bit each).
+    crop: CropMask,
     /// Sampling without replacement, in memory for `num_points`.
     sampler: SparseShuffle,
     /// The `num_points` network input points.
@@ -179,6 +182,7 @@ impl Engine {
             collision: CollisionDetector::new(CollisionParams::default(), caps.max_input_points)
                 .map_err(|e| FormatError::Invalid(e.to_string()))?,
             cropped: Vec::with_capacity(caps.max_input_points),
+            crop: CropMask::new(caps.max_input_points),
             sampler: SparseShuffle::new(n),
             points: Vec::with_capacity(n),
             candidates: Vec::with_capacity(n),
@@ -264,10 +268,7 @@ impl Engine {
             input_points: cloud.len(),
             ..Default::default()
         };
-        if let Some(index) = cloud.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-            return Err(DetectError::NonFinite { index });
-        }
-        self.prepare_points(cloud);
+        self.prepare_points(cloud)?;
         lap(&mut self.timings, 0);
         if self.points.is_empty() {
             return Ok(&self.grasps[..0]);
@@ -389,84 +390,46 @@ impl Engine {
         Ok(&self.grasps[..n])
     }
 
-    /// Crops to the workspace (stride-subsampled past capacity) and samples the network's
-    /// `num_points` (without replacement when there are enough, else all points plus random
-    /// repeats, as the reference loader does), deterministically. The cropped cloud is stored
-    /// (in `cropped`) only when the collision filter needs it: otherwise the partial
-    /// Fisher–Yates shuffle runs on a sparse permutation (the `num_points` low positions plus
-    /// the high positions it swaps) and a second pass over the cloud picks the sampled points,
-    /// so no buffer grows with the input cloud; the sample is the same either way.
-    fn prepare_points(&mut self, cloud: &[[f32; 3]]) {
-        let cap = self.caps.max_input_points;
-        let stride = cloud.len().div_ceil(cap).max(1);
-        let ws = self.opts.workspace;
-        let keep = move |p: &[f32; 3]| {
-            let inside = match ws {
-                Some(b) => {
-                    p[0] >= b[0]
-                        && p[0] <= b[1]
-                        && p[1] >= b[2]
-                        && p[1] <= b[3]
-                        && p[2] >= b[4]
-                        && p[2] <= b[5]
-                }
-                None => true,
-            };
-            // Points at the camera origin are invalid depth, not data.
-            inside && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] > 0.0
-        };
-        let kept = || cloud.iter().step_by(stride).filter(move |p| keep(p));
+    /// Checks every point is finite, crops to the workspace (stride-subsampled past capacity)
+    /// and samples the network's `num_points` (without replacement when there are enough, else
+    /// all points plus random repeats, as the reference loader does), deterministically. The
+    /// crop is a bit per point ([`CropMask`]); the cropped cloud is stored (in `cropped`) only
+    /// when the collision filter needs it. The partial Fisher–Yates shuffle runs on a sparse
+    /// permutation (the `num_points` low positions plus the high positions it swaps), so no
+    /// buffer grows with the input cloud; the sample is the same either way.
+    fn prepare_points(&mut self, cloud: &[[f32; 3]]) -> Result<(), DetectError> {
+        let stride = cloud.len().div_ceil(self.caps.max_input_points).max(1);
+        // Points at the camera origin are invalid depth, not data: the crop drops them.
+        let n = self
+            .crop
+            .build(cloud, stride, self.opts.workspace)
+            .map_err(|index| DetectError::NonFinite { index })?;
         self.cropped.clear();
-        let n = if self.opts.collision {
-            self.cropped.extend(kept());
-            self.cropped.len()
-        } else {
-            kept().count()
-        };
+        if self.opts.collision {
+            self.cropped.extend(self.crop.iter().map(|i| cloud[i]));
+        }
         let want = self.cfg.num_points;
         // Re-seeded every frame: the same cloud gives the same sample.
         let mut rng = SplitMix64::new(0x5EED_0FEC_092A_5F00);
         self.points.clear();
         if n == 0 {
-            return;
+            return Ok(());
         }
         if n >= want {
             self.sampler.shuffle(n, want, &mut rng);
+            let crop = &self.crop;
             let picks = &self.sampler.lo[..want];
-            if self.opts.collision {
-                self.points
-                    .extend(picks.iter().map(|&c| self.cropped[c as usize]));
-            } else {
-                // Second pass: crop index c goes to the output slot that picked it.
-                self.points.resize(want, [0.0; 3]);
-                let order = &mut self.sampler.order;
-                order.clear();
-                order.extend(picks.iter().enumerate().map(|(i, &c)| (c, i as u32)));
-                order.sort_unstable();
-                let mut next = order.iter().peekable();
-                for (c, p) in kept().enumerate() {
-                    match next.peek() {
-                        Some(&&(pc, slot)) if pc as usize == c => {
-                            self.points[slot as usize] = *p;
-                            next.next();
-                        }
-                        Some(_) => {}
-                        None => break,
-                    }
-                }
-            }
+            self.points
+                .extend(picks.iter().map(|&c| cloud[crop.nth(c as usize)]));
         } else {
-            if self.opts.collision {
-                self.points.extend_from_slice(&self.cropped);
-            } else {
-                self.points.extend(kept());
-            }
+            self.points.extend(self.crop.iter().map(|i| cloud[i]));
             for _ in n..want {
                 let p = self.points[rng.below(n)];
                 self.points.push(p);
             }
         }
         self.stats.sampled_points = self.points.len();
+        Ok(())
     }
 }
 
@@ -481,8 +444,6 @@ struct SparseShuffle {
     vals: Vec<u32>,
     /// Slots in use, to empty the table for the next frame.
     used: Vec<u32>,
-    /// (pick, output slot), sorted by pick, for the second pass.
-    order: Vec<(u32, u32)>,
 }
 
 impl SparseShuffle {
@@ -493,7 +454,6 @@ impl SparseShuffle {
             keys: vec![u32::MAX; slots],
             vals: vec![0; slots],
             used: Vec::with_capacity(want),
-            order: Vec::with_capacity(want),
         }
     }
 
@@ -609,13 +569,13 @@ mod tests {
             let mut cloud = scene(n);
             cloud[7] = [0.0; 3];
             e.set_options(DetectOptions::default());
-            e.prepare_points(&cloud);
+            e.prepare_points(&cloud).unwrap();
             let a = e.points.clone();
             e.set_options(DetectOptions {
                 collision: true,
                 ..Default::default()
             });
-            e.prepare_points(&cloud);
+            e.prepare_points(&cloud).unwrap();
             assert_eq!(a, e.points, "n={n}");
             assert_eq!(a.len(), 3000);
         }

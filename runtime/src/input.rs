@@ -142,6 +142,263 @@ pub fn depth_to_points_into(
     n
 }
 
+/// Which points of a cloud the engine keeps (inside the workspace box, not at the camera
+/// origin), as one bit per point, so the sampled points can be taken from the cloud without
+/// copying the cropped cloud: [`build`](Self::build) is one pass over the cloud (which also
+/// checks that every point is finite), [`nth`](Self::nth) finds the c-th kept point from
+/// per-word prefix counts. Allocated once for `max_points` (strided) points.
+#[derive(Debug, Clone)]
+pub struct CropMask {
+    /// Bit k of word k/64: strided point k is kept.
+    bits: Vec<u64>,
+    /// Kept points before each word (one entry more than `bits`).
+    prefix: Vec<u32>,
+    /// `first[b]`: the word holding kept point `64·b`.
+    first: Vec<u32>,
+    stride: usize,
+    kept: usize,
+    cap: usize,
+}
+
+impl CropMask {
+    pub fn new(max_points: usize) -> Self {
+        let words = max_points.div_ceil(64) + 1;
+        CropMask {
+            bits: Vec::with_capacity(words),
+            prefix: Vec::with_capacity(words + 1),
+            first: Vec::with_capacity(words + 1),
+            stride: 1,
+            kept: 0,
+            cap: max_points,
+        }
+    }
+
+    /// Marks the kept points among every `stride`-th point of `cloud` (at most the capacity of
+    /// them) and returns how many there are; `Err(index)` of the first point that is not finite
+    /// (every point is checked, strided or not). A point is kept when it lies in `workspace`
+    /// (xmin,xmax,ymin,ymax,zmin,zmax, bounds included) and `x² + y² + z² > 0`.
+    pub fn build(
+        &mut self,
+        cloud: &[[f32; 3]],
+        stride: usize,
+        workspace: Option<[f32; 6]>,
+    ) -> Result<usize, usize> {
+        let stride = stride.max(1);
+        let n = cloud.len().div_ceil(stride).min(self.cap);
+        let words = n.div_ceil(64);
+        self.stride = stride;
+        self.bits.clear();
+        self.bits.resize(words, 0);
+        let inf = f32::INFINITY;
+        let b = workspace.unwrap_or([-inf, inf, -inf, inf, -inf, inf]);
+        if stride == 1 {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature.
+                    unsafe { mark_avx512(&cloud[..n], &b, &mut self.bits) }?;
+                } else {
+                    mark(&cloud[..n], 1, n, &b, &mut self.bits)?;
+                }
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            mark(&cloud[..n], 1, n, &b, &mut self.bits)?;
+            if let Some(i) = cloud[n..].iter().position(|p| !finite(p)) {
+                return Err(n + i);
+            }
+        } else {
+            if let Some(i) = cloud.iter().position(|p| !finite(p)) {
+                return Err(i);
+            }
+            mark(cloud, stride, n, &b, &mut self.bits)?;
+        }
+        self.prefix.clear();
+        let mut sum = 0u32;
+        for &w in &self.bits {
+            self.prefix.push(sum);
+            sum += w.count_ones();
+        }
+        self.prefix.push(sum);
+        self.kept = sum as usize;
+        self.first.clear();
+        for (w, pair) in self.prefix.windows(2).enumerate() {
+            // Blocks of 64 kept points whose first point lies in word w.
+            let (a, b) = (
+                (pair[0] as usize).div_ceil(64),
+                (pair[1] as usize).div_ceil(64),
+            );
+            for _ in a..b {
+                self.first.push(w as u32);
+            }
+        }
+        Ok(self.kept)
+    }
+
+    /// Kept points of the last [`build`](Self::build).
+    pub fn kept(&self) -> usize {
+        self.kept
+    }
+
+    /// Cloud index of the `c`-th kept point (`c < kept()`).
+    pub fn nth(&self, c: usize) -> usize {
+        debug_assert!(c < self.kept);
+        let mut w = self.first[c / 64] as usize;
+        while self.prefix[w + 1] as usize <= c {
+            w += 1;
+        }
+        let r = (c - self.prefix[w] as usize) as u32;
+        (w * 64 + select(self.bits[w], r) as usize) * self.stride
+    }
+
+    /// Cloud indices of the kept points, in order.
+    pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
+        self.bits.iter().enumerate().flat_map(move |(w, &bits)| {
+            let mut x = bits;
+            std::iter::from_fn(move || {
+                (x != 0).then(|| {
+                    let k = x.trailing_zeros() as usize;
+                    x &= x - 1;
+                    (w * 64 + k) * self.stride
+                })
+            })
+        })
+    }
+}
+
+#[inline]
+fn finite(p: &[f32; 3]) -> bool {
+    p.iter().all(|v| v.is_finite())
+}
+
+#[inline]
+fn keep(p: &[f32; 3], b: &[f32; 6]) -> bool {
+    p[0] >= b[0]
+        && p[0] <= b[1]
+        && p[1] >= b[2]
+        && p[1] <= b[3]
+        && p[2] >= b[4]
+        && p[2] <= b[5]
+        && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] > 0.0
+}
+
+/// Marks `keep` of every `stride`-th point of `cloud` into `bits` (one per strided point);
+/// with stride 1 also checks finiteness (`Err` of the first bad index).
+fn mark(
+    cloud: &[[f32; 3]],
+    stride: usize,
+    n: usize,
+    b: &[f32; 6],
+    bits: &mut [u64],
+) -> Result<(), usize> {
+    for (k, p) in cloud.iter().step_by(stride).enumerate().take(n) {
+        if stride == 1 && !finite(p) {
+            return Err(k);
+        }
+        bits[k / 64] |= (keep(p, b) as u64) << (k % 64);
+    }
+    Ok(())
+}
+
+/// [`mark`] for stride 1 on AVX-512: 16 points (three vectors) at a time, deinterleaved by
+/// two permutes per axis; the same comparisons and the same `x·x + y·y + z·z` (no FMA).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn mark_avx512(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), usize> {
+    use std::arch::x86_64::*;
+    let full = cloud.len() / 16 * 16;
+    let f = cloud.as_ptr() as *const f32;
+    // Axis a of point j is float 3j + a: the first permute takes what lies in the first two
+    // vectors (indices < 32), the second fills the rest from the third vector.
+    let idx = |a: i32| -> (__m512i, __m512i, u16) {
+        let mut i1 = [0i32; 16];
+        let mut i2 = [0i32; 16];
+        let mut from_third = 0u16;
+        for j in 0..16 {
+            let g = 3 * j as i32 + a;
+            if g < 32 {
+                i1[j] = g;
+                i2[j] = j as i32;
+            } else {
+                i2[j] = 16 + (g - 32);
+                from_third |= 1 << j;
+            }
+        }
+        (
+            _mm512_loadu_si512(i1.as_ptr() as *const _),
+            _mm512_loadu_si512(i2.as_ptr() as *const _),
+            from_third,
+        )
+    };
+    let (x1, x2, _) = idx(0);
+    let (y1, y2, _) = idx(1);
+    let (z1, z2, _) = idx(2);
+    let exp = _mm512_set1_epi32(0x7f80_0000);
+    let bv = b.map(|v| _mm512_set1_ps(v));
+    let zero = _mm512_setzero_ps();
+    let mut k = 0;
+    while k < full {
+        let a0 = _mm512_loadu_ps(f.add(3 * k));
+        let a1 = _mm512_loadu_ps(f.add(3 * k + 16));
+        let a2 = _mm512_loadu_ps(f.add(3 * k + 32));
+        // Not finite: all exponent bits set.
+        let bad = |v: __m512| {
+            let e = _mm512_and_si512(_mm512_castps_si512(v), exp);
+            _mm512_cmpeq_epi32_mask(e, exp)
+        };
+        if (bad(a0) | bad(a1) | bad(a2)) != 0 {
+            let i = cloud[k..k + 16]
+                .iter()
+                .position(|p| !finite(p))
+                .unwrap_or(0);
+            return Err(k + i);
+        }
+        let x = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, x1, a1), x2, a2);
+        let y = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, y1, a1), y2, a2);
+        let z = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, z1, a1), z2, a2);
+        let r2 = _mm512_add_ps(
+            _mm512_add_ps(_mm512_mul_ps(x, x), _mm512_mul_ps(y, y)),
+            _mm512_mul_ps(z, z),
+        );
+        let mut m = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(r2, zero);
+        m &=
+            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, bv[0]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(x, bv[1]);
+        m &=
+            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, bv[2]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, bv[3]);
+        m &=
+            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, bv[4]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, bv[5]);
+        bits[k / 64] |= (m as u64) << (k % 64);
+        k += 16;
+    }
+    for (j, p) in cloud[full..].iter().enumerate() {
+        let k = full + j;
+        if !finite(p) {
+            return Err(k);
+        }
+        bits[k / 64] |= (keep(p, b) as u64) << (k % 64);
+    }
+    Ok(())
+}
+
+/// Position of the `r`-th set bit of `x` (r < popcount).
+#[inline]
+fn select(x: u64, r: u32) -> u32 {
+    let (mut x, mut r, mut base) = (x, r, 0);
+    // Whole bytes first, then bits.
+    loop {
+        let c = ((x & 0xff) as u8).count_ones();
+        if r < c {
+            break;
+        }
+        r -= c;
+        x >>= 8;
+        base += 8;
+    }
+    for _ in 0..r {
+        x &= x - 1;
+    }
+    base + x.trailing_zeros()
+}
+
 /// Reads a point cloud, choosing the reader by extension (`.ply`, `.npy`, `.png`; a PNG needs
 /// `depth`).
 pub fn read_points(path: &Path, depth: Option<&DepthParams>) -> Result<Vec<[f32; 3]>, InputError> {
@@ -949,6 +1206,95 @@ mod tests {
                 cy: 366.5
             }
         );
+    }
+
+    /// The crop mask keeps exactly the points the plain filter keeps, finds the c-th one, and
+    /// reports the first non-finite point, on every path (AVX-512 or not, strided or not).
+    #[test]
+    fn crop_mask_matches_the_plain_filter() {
+        let u = crate::golden::uniform(5, 3 * 5000);
+        let mut cloud: Vec<[f32; 3]> = u
+            .chunks_exact(3)
+            .map(|c| [c[0] as f32, c[1] as f32, 0.5 + c[2] as f32])
+            .collect();
+        for i in (0..cloud.len()).step_by(37) {
+            cloud[i] = [0.0; 3];
+        }
+        cloud[100] = [0.25, -0.5, 0.75]; // on the box's bounds: kept
+        let ws = [-0.5, 0.25, -0.5, 0.5, 0.0, 0.75];
+        let mut m = CropMask::new(5000);
+        for n in [5000usize, 4999, 63, 64, 65, 17, 1, 0] {
+            let cloud = &cloud[..n];
+            for (stride, box_) in [(1, None), (1, Some(ws)), (3, Some(ws)), (2, None)] {
+                let want: Vec<usize> = (0..n)
+                    .step_by(stride)
+                    .filter(|&i| {
+                        keep(
+                            &cloud[i],
+                            &box_.unwrap_or([
+                                f32::NEG_INFINITY,
+                                f32::INFINITY,
+                                f32::NEG_INFINITY,
+                                f32::INFINITY,
+                                f32::NEG_INFINITY,
+                                f32::INFINITY,
+                            ]),
+                        )
+                    })
+                    .collect();
+                assert_eq!(
+                    m.build(cloud, stride, box_),
+                    Ok(want.len()),
+                    "n={n} stride={stride}"
+                );
+                assert_eq!(m.iter().collect::<Vec<_>>(), want);
+                if stride == 1 {
+                    // The portable marking gives the same bits as the one `build` chose.
+                    let b = box_.unwrap_or([
+                        f32::NEG_INFINITY,
+                        f32::INFINITY,
+                        f32::NEG_INFINITY,
+                        f32::INFINITY,
+                        f32::NEG_INFINITY,
+                        f32::INFINITY,
+                    ]);
+                    let mut bits = vec![0u64; n.div_ceil(64)];
+                    mark(cloud, 1, n, &b, &mut bits).unwrap();
+                    assert_eq!(bits, m.bits);
+                }
+                for (c, &i) in want.iter().enumerate() {
+                    assert_eq!(m.nth(c), i, "n={n} c={c}");
+                }
+            }
+        }
+        let mut bad = cloud.clone();
+        bad[4000][2] = f32::NAN;
+        bad[4500][0] = f32::INFINITY;
+        assert_eq!(m.build(&bad, 1, None), Err(4000));
+        assert_eq!(m.build(&bad, 7, Some(ws)), Err(4000));
+        bad[3][1] = f32::NEG_INFINITY;
+        assert_eq!(m.build(&bad, 1, None), Err(3));
+        let all = [
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+        ];
+        assert_eq!(mark(&bad, 1, bad.len(), &all, &mut vec![0; 100]), Err(3));
+        assert!(cloud.iter().any(|p| !keep(p, &ws)) && cloud.iter().any(|p| keep(p, &ws)));
+    }
+
+    #[test]
+    fn select_finds_the_rth_set_bit() {
+        let x =
+            0b1011_0000_0000_0000_0000_0001_0000_0000_1000_0000_0000_0000_0000_0000_1001_0110u64;
+        let ones: Vec<u32> = (0..64).filter(|b| x >> b & 1 == 1).collect();
+        for (r, &b) in ones.iter().enumerate() {
+            assert_eq!(select(x, r as u32), b);
+        }
+        assert_eq!(select(u64::MAX, 63), 63);
     }
 
     fn write_png(path: &Path, w: u32, h: u32, ct: png::ColorType, bd: png::BitDepth, data: &[u8]) {
