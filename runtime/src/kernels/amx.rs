@@ -276,7 +276,11 @@ impl I8Kernel for AmxI8 {
     }
 
     unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        super::avx512::quantize512(x, n, inv, 0, dst)
+        super::avx512::quantize512(x, n, inv, 0, dst, n)
+    }
+
+    unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
+        super::avx512::quantize512(x, n, inv, 0, dst, padded)
     }
 
     unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {

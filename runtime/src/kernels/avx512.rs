@@ -174,7 +174,10 @@ impl I8Kernel for Avx512Vnni {
         absmax512(x, n)
     }
     unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        quantize512(x, n, inv, 0x80, dst)
+        quantize512(x, n, inv, 0x80, dst, n)
+    }
+    unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
+        quantize512(x, n, inv, 0x80, dst, padded)
     }
     unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
         load_row512(src, n, dst, padded, 0x80)
@@ -196,42 +199,70 @@ pub(crate) unsafe fn load_row512(src: *const u8, n: usize, dst: *mut u8, padded:
     }
 }
 
+/// `max |x[i]|` in four independent accumulators (one `vmaxps` chain would cost its latency
+/// per 16 floats); max is exact, so the order does not change the result.
 #[target_feature(enable = "avx512f")]
 pub(crate) unsafe fn absmax512(x: *const f32, n: usize) -> f32 {
-    let mut m = _mm512_setzero_ps();
+    let mut m = [_mm512_setzero_ps(); 4];
     let mut i = 0;
-    while i + 16 <= n {
-        m = _mm512_max_ps(m, _mm512_abs_ps(_mm512_loadu_ps(x.add(i))));
+    while i + 64 <= n {
+        for (j, mj) in m.iter_mut().enumerate() {
+            *mj = _mm512_max_ps(*mj, _mm512_abs_ps(_mm512_loadu_ps(x.add(i + 16 * j))));
+        }
+        i += 64;
+    }
+    while i < n {
+        let v = _mm512_maskz_loadu_ps(mask16(n - i), x.add(i));
+        m[0] = _mm512_max_ps(m[0], _mm512_abs_ps(v));
         i += 16;
     }
-    if i < n {
-        let v = _mm512_maskz_loadu_ps(mask16(n - i), x.add(i));
-        m = _mm512_max_ps(m, _mm512_abs_ps(v));
-    }
+    let m = _mm512_max_ps(_mm512_max_ps(m[0], m[1]), _mm512_max_ps(m[2], m[3]));
     _mm512_reduce_max_ps(m)
 }
 
-/// Same values as [`super::int8::quantize`]: clamp, round to nearest even, saturate to i8.
-#[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn quantize512(x: *const f32, n: usize, inv: f32, xor: u8, dst: *mut u8) {
+/// Same values as [`super::int8::quantize`]: clamp, round to nearest even, saturate to i8,
+/// then `xor` bytes up to `padded`. 64 floats per step through two saturating packs (exact:
+/// the values are already in −127..=127) and one dword permute back into order.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub(crate) unsafe fn quantize512(
+    x: *const f32,
+    n: usize,
+    inv: f32,
+    xor: u8,
+    dst: *mut u8,
+    padded: usize,
+) {
     let s = _mm512_set1_ps(inv);
     let lo = _mm512_set1_ps(-127.0);
     let hi = _mm512_set1_ps(127.0);
-    let flip = _mm_set1_epi8(xor as i8);
+    let fill = _mm512_set1_epi8(xor as i8);
+    let q32 =
+        |v: __m512| _mm512_cvtps_epi32(_mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(v, s), lo), hi));
+    // After the packs, 128-bit lane L holds dwords [a_L, b_L, c_L, d_L] (4 bytes each).
+    let order = _mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
     let mut i = 0;
+    while i + 64 <= n {
+        let a = q32(_mm512_loadu_ps(x.add(i)));
+        let b = q32(_mm512_loadu_ps(x.add(i + 16)));
+        let c = q32(_mm512_loadu_ps(x.add(i + 32)));
+        let d = q32(_mm512_loadu_ps(x.add(i + 48)));
+        let abcd = _mm512_packs_epi16(_mm512_packs_epi32(a, b), _mm512_packs_epi32(c, d));
+        let out = _mm512_xor_si512(_mm512_permutexvar_epi32(order, abcd), fill);
+        _mm512_storeu_si512(dst.add(i) as *mut _, out);
+        i += 64;
+    }
+    let flip = _mm_set1_epi8(xor as i8);
     while i < n {
         let m = mask16(n - i);
-        let v = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, x.add(i)), s);
-        let v = _mm512_min_ps(_mm512_max_ps(v, lo), hi);
-        let q = _mm512_cvtsepi32_epi8(_mm512_cvtps_epi32(v));
-        let q = _mm_xor_si128(q, flip);
-        if n - i >= 16 {
-            _mm_storeu_si128(dst.add(i) as *mut __m128i, q);
-        } else {
-            let mut t = [0u8; 16];
-            _mm_storeu_si128(t.as_mut_ptr() as *mut __m128i, q);
-            std::ptr::copy_nonoverlapping(t.as_ptr(), dst.add(i), n - i);
-        }
+        let q = _mm512_cvtsepi32_epi8(q32(_mm512_maskz_loadu_ps(m, x.add(i))));
+        _mm_mask_storeu_epi8(dst.add(i) as *mut i8, m, _mm_xor_si128(q, flip));
         i += 16;
+    }
+    let mut t = n;
+    while t < padded {
+        let left = padded - t;
+        let m: __mmask64 = if left >= 64 { !0 } else { (1u64 << left) - 1 };
+        _mm512_mask_storeu_epi8(dst.add(t) as *mut i8, m, fill);
+        t += 64;
     }
 }

@@ -106,6 +106,16 @@ pub(crate) trait I8Kernel {
     /// # Safety
     /// `x` valid for `n` reads, `dst` for `n` writes; CPU features present.
     unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8);
+    /// [`quantize`](Self::quantize), then `XOR` bytes from `n` up to `padded` (nothing after).
+    ///
+    /// # Safety
+    /// As for `quantize`, with `dst` valid for `padded` writes.
+    unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
+        Self::quantize(x, n, inv, dst);
+        for t in n..padded {
+            *dst.add(t) = Self::XOR;
+        }
+    }
 }
 
 /// Where the rows of one GEMM come from and go to, as raw pointers so that threads can share them.
@@ -155,10 +165,7 @@ pub(crate) unsafe fn quantize_rows<K: I8Kernel>(
         };
         *sa.add(i) = s;
         let dst = q.add(i * stride);
-        K::quantize(xr, cin, inv, dst);
-        for t in cin..stride {
-            *dst.add(t) = K::XOR;
-        }
+        K::quantize_padded(xr, cin, inv, dst, stride);
     }
 }
 // SAFETY: the callers split the work so that no two threads write the same output element.
@@ -299,10 +306,7 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
                 if ops.xq.is_some() {
                     K::load_row(qrows[r].add(k0), kc4, dst, kcp);
                 } else {
-                    K::quantize(xs[r].add(k0), kc, inv[r], dst);
-                    if kcp > kc {
-                        std::ptr::write_bytes(dst.add(kc), K::XOR, kcp - kc);
-                    }
+                    K::quantize_padded(xs[r].add(k0), kc, inv[r], dst, kcp);
                 }
             }
             for pj in panels.clone() {

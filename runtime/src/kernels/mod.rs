@@ -157,6 +157,7 @@ fn cpu() -> CpuFeatures {
                 avx512f: is_x86_feature_detected!("avx512f"),
                 avx512vnni: is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw")
+                    && is_x86_feature_detected!("avx512vl")
                     && is_x86_feature_detected!("avx512vnni"),
             }
         }
