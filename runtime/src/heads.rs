@@ -124,10 +124,17 @@ impl Attention {
             &mut s.ctx[..rows * d],
         );
         self.o.forward(s.ctx, rows, y, false);
-        for (yv, &xv) in y[..rows * d].iter_mut().zip(x) {
-            *yv += xv;
-        }
-        layer_norm(&mut y[..rows * d], d, &self.gamma, &self.beta);
+        // Residual and LayerNorm, row ranges over the pool.
+        let (x, y) = (&x[..rows * d], &mut y[..rows * d]);
+        let yp = SyncMut(y.as_mut_ptr());
+        for_row_ranges(rows, d, &|r0, r1| {
+            // SAFETY: each range's rows of `y` are written by its call alone; `y` outlives it.
+            let ys = unsafe { yp.slice(r0 * d, (r1 - r0) * d) };
+            for (yv, &xv) in ys.iter_mut().zip(&x[r0 * d..r1 * d]) {
+                *yv += xv;
+            }
+            layer_norm(ys, d, &self.gamma, &self.beta);
+        });
     }
 }
 
@@ -397,14 +404,31 @@ impl Heads {
             .forward(seed_feat, m, &mut ws.features, true);
         self.view_conv2
             .forward(&ws.features, m, &mut ws.view_score, false);
-        for i in 0..m {
-            let v = argmax(&ws.view_score[i * nv..(i + 1) * nv]);
-            ws.view[i] = v as u32;
-            ws.view_rot[i] = views::view_rotation(v, 0.0);
-        }
-        for (r, &x) in ws.features[..m * f].iter_mut().zip(seed_feat) {
-            *r += x;
-        }
+        assert!(ws.view.len() >= m && ws.view_rot.len() >= m && ws.features.len() >= m * f);
+        let (score, view) = (&ws.view_score[..m * nv], SyncMut(ws.view.as_mut_ptr()));
+        let (rot, feat) = (
+            SyncMut(ws.view_rot.as_mut_ptr()),
+            SyncMut(ws.features.as_mut_ptr()),
+        );
+        for_row_ranges(m, nv + f, &|i0, i1| {
+            // SAFETY: seeds i0..i1 of each buffer (all hold `m` seeds, checked above) are
+            // written by this call alone, and the buffers outlive it.
+            let (view, rot, feat) = unsafe {
+                (
+                    view.slice(i0, i1 - i0),
+                    rot.slice(i0, i1 - i0),
+                    feat.slice(i0 * f, (i1 - i0) * f),
+                )
+            };
+            for (i, (v, r)) in (i0..i1).zip(view.iter_mut().zip(rot)) {
+                let best = argmax(&score[i * nv..(i + 1) * nv]);
+                *v = best as u32;
+                *r = views::view_rotation(best, 0.0);
+            }
+            for (r, &x) in feat.iter_mut().zip(&seed_feat[i0 * f..i1 * f]) {
+                *r += x;
+            }
+        });
         lap(ws, 0);
 
         // Cylinder grouping among the seeds, local coordinates in each seed's gripper frame.
@@ -679,6 +703,19 @@ impl Heads {
         }
         [t1 - t0, t2 - t1, stage_clock() - t2]
     }
+}
+
+/// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
+/// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
+fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let tasks = (crate::kernels::threads() * 2).min(rows / 16);
+    if tasks < 2 || rows * width < 1 << 15 {
+        return f(0, rows);
+    }
+    crate::kernels::with_global_pool(|pool| match pool {
+        Some(pool) => pool.run(tasks, &|t| f(t * rows / tasks, (t + 1) * rows / tasks)),
+        None => f(0, rows),
+    })
 }
 
 /// Seeds per task of the parallel cylinder query.
@@ -1048,7 +1085,16 @@ mod tests {
     #[test]
     fn heads_on_two_threads_equal_one_thread() {
         let cfg = ArchConfig::edge();
-        let m = 3 * CHUNK_SEEDS + 5;
+        // Every seed makes the view head's and attn4's row passes go parallel too; 101 leaves
+        // the last chunk partial.
+        assert!(cfg.num_seeds * 4 * cfg.token_dim >= 1 << 15);
+        for m in [101, cfg.num_seeds] {
+            two_threads_equal_one(&cfg, m);
+        }
+    }
+
+    fn two_threads_equal_one(cfg: &ArchConfig, m: usize) {
+        let cfg = cfg.clone();
         let xyz: Vec<[f32; 3]> = crate::golden::uniform(11, m * 3)
             .chunks_exact(3)
             .map(|c| {
