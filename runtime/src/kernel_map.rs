@@ -153,7 +153,15 @@ impl KernelMap {
         let inp = self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32;
         let out = self.out.spare_capacity_mut().as_mut_ptr() as *mut u32;
         let cells = &grid.cells[..];
-        for (i, &c) in grid.cell.iter().enumerate() {
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the feature; the pointers have room for the regions.
+                done = unsafe { search_avx512(&grid.cell, cells, off, cur, inp, out) };
+            }
+        }
+        for (i, &c) in grid.cell.iter().enumerate().skip(done) {
             for (&o, at) in off.iter().zip(cur.iter_mut()) {
                 let j = cells[(c as i64 + o) as usize];
                 // SAFETY: `*at` stays inside region w, `[w·n, w·n + i]`, within the capacity.
@@ -221,6 +229,46 @@ impl KernelMap {
             self.close_segment();
         }
     }
+}
+
+/// The voxel-major grid search of [`KernelMap::build_submanifold_grid`] on AVX-512, 16
+/// voxels at a time: one gather per offset, the hits compressed into the offset's region.
+/// Returns how many voxels it handled (a multiple of 16; the caller does the rest).
+///
+/// # Safety
+/// The CPU has AVX-512F; `inp`/`out` have room for every region (`cur[w]` plus `n`), every
+/// `cell + off` indexes `cells`, and `cells.len()` fits an i32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn search_avx512(
+    cell: &[u32],
+    cells: &[u32],
+    off: &[i64],
+    cur: &mut [usize],
+    inp: *mut u32,
+    out: *mut u32,
+) -> usize {
+    use std::arch::x86_64::*;
+    if cells.len() > i32::MAX as usize {
+        return 0;
+    }
+    let full = cell.len() / 16 * 16;
+    let one = _mm512_set1_epi32(1);
+    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let base = cells.as_ptr() as *const i32;
+    for i0 in (0..full).step_by(16) {
+        let c = _mm512_loadu_si512(cell.as_ptr().add(i0) as *const _);
+        let rows = _mm512_add_epi32(_mm512_set1_epi32(i0 as i32), lanes);
+        for (&o, at) in off.iter().zip(cur.iter_mut()) {
+            let idx = _mm512_add_epi32(c, _mm512_set1_epi32(o as i32));
+            let j = _mm512_i32gather_epi32::<4>(idx, base);
+            let hit = _mm512_test_epi32_mask(j, j);
+            _mm512_mask_compressstoreu_epi32(inp.add(*at) as *mut _, hit, _mm512_sub_epi32(j, one));
+            _mm512_mask_compressstoreu_epi32(out.add(*at) as *mut _, hit, rows);
+            *at += hit.count_ones() as usize;
+        }
+    }
+    full
 }
 
 /// Dense lookup over the padded bounding box of one coordinate set, in stride units: cell →
