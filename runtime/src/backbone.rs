@@ -101,6 +101,34 @@ impl BasicBlock {
             None => add_relu(&mut out[..n * c], &x[..n * c]),
         }
     }
+
+    /// [`Self::forward`] with the output written over the input `buf` (`[n, cin]` in, `[n, cout]`
+    /// out, same bits): with a downsample the input is dead once conv1 and the downsample have
+    /// read it; without one, conv2 goes to `res` and the input (the identity residual) takes
+    /// the sum, which is the same sum.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_in_place(
+        &self,
+        map: &KernelMap,
+        buf: &mut [f32],
+        n: usize,
+        tmp: &mut [f32],
+        res: &mut [f32],
+        xq: &mut QuantBuf,
+    ) {
+        let c = self.conv2.cout();
+        let x = &buf[..n * self.conv1.cin()];
+        self.conv1.forward(map, x, tmp, n, true, xq);
+        let h = &tmp[..n * self.conv1.cout()];
+        match &self.ds {
+            Some(ds) => {
+                ds.forward_quantized(x, xq, n, res, false);
+                self.conv2.forward(map, h, buf, n, false, xq);
+            }
+            None => self.conv2.forward(map, h, res, n, false, xq),
+        }
+        add_relu(&mut buf[..n * c], &res[..n * c]);
+    }
 }
 
 fn request(
@@ -210,7 +238,7 @@ impl Backbone {
         ws: &'w mut BackboneWorkspace,
         coords: &[[i32; 3]],
     ) -> Result<&'w [f32], VoxelError> {
-        let mut clock = self.trunk(ws, coords)?;
+        let mut clock = self.trunk(ws, coords, true)?;
         let n0 = ws.maps.level(0).len();
         let (body, fin) = ws.stages.split_at_mut(9);
         let b8 = &body[8][..n0 * self.final_.cin()];
@@ -226,16 +254,27 @@ impl Backbone {
 
     /// Everything but the final 1×1 layer (its time slot is zeroed): the engine then computes the
     /// final features only in chunks and for the seeds ([`Self::final_rows`]), so the
-    /// `[voxels, feat_dim]` output is never stored. `stage("final")` is not filled.
+    /// `[voxels, feat_dim]` output is never stored. `stage("final")` is not filled, and the
+    /// decoder's stages are not kept (each decoder block writes its output over its
+    /// concatenated input, which the next level's transposed convolution reads): `stage` gives
+    /// `block8` but not `block5`..`block7`. Same bits as [`Self::forward`], with the memory of
+    /// four stride-1..8 activations less.
     pub fn forward_trunk(
         &self,
         ws: &mut BackboneWorkspace,
         coords: &[[i32; 3]],
     ) -> Result<(), VoxelError> {
-        self.trunk(ws, coords).map(|_| ())
+        self.trunk(ws, coords, false).map(|_| ())
     }
 
-    fn trunk(&self, ws: &mut BackboneWorkspace, coords: &[[i32; 3]]) -> Result<Clock, VoxelError> {
+    /// Stem, encoder and decoder; `keep`: every stage in its own buffer, else the decoder's in
+    /// `cat` (see [`Self::forward_trunk`]).
+    fn trunk(
+        &self,
+        ws: &mut BackboneWorkspace,
+        coords: &[[i32; 3]],
+        keep: bool,
+    ) -> Result<Clock, VoxelError> {
         assert_eq!(
             ws.widths, self.widths,
             "workspace built for another configuration"
@@ -243,6 +282,7 @@ impl Backbone {
         let t0 = stage_clock();
         ws.input.clear();
         ws.n_input = 0;
+        ws.decoder_kept = keep;
         ws.maps.build(coords)?;
         ws.input.extend_from_slice(coords);
         ws.n_input = coords.len();
@@ -281,14 +321,18 @@ impl Backbone {
         }
 
         // Decoder: stage 5 + i at level 3 − i = block(cat(relu(up_i(stage 4 + i)), skip)).
+        // Unless `keep`, block 5 + i writes over its input in `cat`, where up_(i+1) reads it.
         for i in 0..4 {
             let lf = 3 - i;
-            let (prev, rest) = stages.split_at_mut(5 + i);
             let up = &self.up[i];
-            let x = &prev[4 + i][..n(lf + 1) * widths[4 + i]];
+            let nx = n(lf + 1) * widths[4 + i];
+            let x = match keep || i == 0 {
+                true => &stages[4 + i][..nx],
+                false => &cat[..nx],
+            };
             up.forward_transposed(maps.down(lf), x, t_up, n(lf), true, xq);
             // Skip of level lf: the stem (level 0) or block lf.
-            let skip = &prev[lf];
+            let skip = &stages[lf];
             let w = self.dec[i].conv1.cin();
             let (cu, cs) = (up.cout(), w - up.cout());
             for r in 0..n(lf) {
@@ -297,7 +341,10 @@ impl Backbone {
             }
             let map = maps.submanifold(lf, 3);
             // `t_up` is consumed by the concatenation: it takes the residual.
-            self.dec[i].forward(map, cat, n(lf), &mut rest[0], tmp, t_up, xq);
+            match keep {
+                true => self.dec[i].forward(map, cat, n(lf), &mut stages[5 + i], tmp, t_up, xq),
+                false => self.dec[i].forward_in_place(map, cat, n(lf), tmp, t_up, xq),
+            }
             clock.lap(timings);
         }
 
@@ -319,7 +366,10 @@ impl Backbone {
     pub fn final_rows(&self, ws: &mut BackboneWorkspace, input_rows: &[u32], out: &mut [f32]) {
         let t0 = stage_clock();
         let n0 = ws.maps.level(0).len();
-        let b8 = &ws.stages[8][..n0 * self.final_.cin()];
+        let b8 = match ws.decoder_kept {
+            true => &ws.stages[8][..n0 * self.final_.cin()],
+            false => &ws.cat[..n0 * self.final_.cin()],
+        };
         ws.final_idx.clear();
         if ws.inv_perm.is_empty() {
             ws.final_idx.extend_from_slice(input_rows);
@@ -330,6 +380,34 @@ impl Backbone {
         self.final_.forward_gather(b8, &ws.final_idx, out, false);
         let slot = &mut ws.timings[TIMED.len() - 1].1;
         *slot += stage_clock() - t0;
+    }
+
+    /// The final features of `input_rows` into the workspace's scratch, read back with
+    /// [`BackboneWorkspace::final_scratch`]: computed as [`Self::final_rows`] does after
+    /// [`Self::forward_trunk`], copied from the `final` stage after [`Self::forward`]. The
+    /// scratch holds the convolutions' intermediates during a pass, so it costs no memory of its
+    /// own; it is valid until the next pass. Panics if the workspace was built for fewer rows
+    /// ([`BackboneWorkspace::with_final_rows`]).
+    pub fn final_rows_to_scratch(&self, ws: &mut BackboneWorkspace, input_rows: &[u32]) {
+        let f = self.feat_dim();
+        let n = input_rows.len() * f;
+        assert!(
+            n <= ws.tmp.len(),
+            "{} final rows do not fit the workspace's scratch",
+            input_rows.len()
+        );
+        let mut out = std::mem::take(&mut ws.tmp);
+        if ws.decoder_kept {
+            let feats = &ws.stages[9];
+            for (o, &i) in out[..n].chunks_exact_mut(f).zip(input_rows) {
+                let i = i as usize;
+                o.copy_from_slice(&feats[i * f..(i + 1) * f]);
+            }
+        } else {
+            self.final_rows(ws, input_rows, &mut out[..n]);
+        }
+        ws.tmp = out;
+        ws.scratch_rows = input_rows.len();
     }
 }
 
@@ -380,8 +458,13 @@ pub struct BackboneWorkspace {
     inv_perm: Vec<u32>,
     /// Level-0 rows of one [`Backbone::final_rows`] call.
     final_idx: Vec<u32>,
+    /// Rows in `tmp` of the last [`Backbone::final_rows_to_scratch`].
+    scratch_rows: usize,
     /// Each layer's input quantised once (int8 models).
     xq: QuantBuf,
+    /// The last pass kept the decoder's stages in their buffers (else block 5..8 wrote into
+    /// `cat`, where block8's output is).
+    decoder_kept: bool,
     input: Vec<[i32; 3]>,
     n_input: usize,
     timings: [(&'static str, Duration); TIMED.len()],
@@ -389,6 +472,12 @@ pub struct BackboneWorkspace {
 
 impl BackboneWorkspace {
     pub fn new(cfg: &ArchConfig, max_voxels: usize) -> Self {
+        Self::with_final_rows(cfg, max_voxels, 0)
+    }
+
+    /// [`Self::new`], with scratch for `max_final_rows` rows of
+    /// [`Backbone::final_rows_to_scratch`].
+    pub fn with_final_rows(cfg: &ArchConfig, max_voxels: usize, max_final_rows: usize) -> Self {
         let p = cfg.planes;
         let i0 = cfg.init_dim;
         let widths = stage_widths(cfg);
@@ -407,10 +496,12 @@ impl BackboneWorkspace {
             t_down: buf(max_plane.max(i0)),
             t_up: buf(max_plane),
             cat: buf(max_cat),
-            tmp: buf(max_plane),
+            tmp: vec![0f32; (max_voxels * max_plane).max(max_final_rows * cfg.feat_dim)],
             inv_perm: Vec::with_capacity(max_voxels),
             final_idx: Vec::with_capacity(max_voxels),
+            scratch_rows: 0,
             xq: QuantBuf::new(max_voxels, max_ch),
+            decoder_kept: true,
             input: Vec::with_capacity(max_voxels),
             n_input: 0,
             timings: TIMED.map(|t| (t, Duration::ZERO)),
@@ -419,7 +510,8 @@ impl BackboneWorkspace {
 
     /// Coordinates (input-voxel units) and features `[n, width]` of stage `name` of the last
     /// frame (one of [`STAGES`]). Rows are in the backbone's order (coordinate-key order), except
-    /// `final`, which is in the input order.
+    /// `final`, which is in the input order. After [`Backbone::forward_trunk`], `block5`..`block7`
+    /// are `None` (not kept) and `final` holds no features of that frame.
     pub fn stage(&self, name: &str) -> Option<(&[[i32; 3]], &[f32])> {
         let s = STAGES.iter().position(|&s| s == name)?;
         let coords = if s == 9 {
@@ -427,7 +519,17 @@ impl BackboneWorkspace {
         } else {
             self.maps.level(STAGE_LEVEL[s]).coords()
         };
-        Some((coords, &self.stages[s][..coords.len() * self.widths[s]]))
+        let buf = match (self.decoder_kept, s) {
+            (false, 5..=7) => return None,
+            (false, 8) => &self.cat,
+            _ => &self.stages[s],
+        };
+        Some((coords, &buf[..coords.len() * self.widths[s]]))
+    }
+
+    /// The rows of the last [`Backbone::final_rows_to_scratch`], `[rows, feat_dim]`.
+    pub fn final_scratch(&self) -> &[f32] {
+        &self.tmp[..self.scratch_rows * self.widths[9]]
     }
 
     /// Elapsed time of each part of the last forward pass (names in [`TIMED`]).
@@ -498,6 +600,41 @@ mod tests {
                 let (c, f) = ws.stage(s).unwrap();
                 assert!(!c.is_empty() && f.iter().all(|v| v.is_finite()), "{s}");
             }
+        }
+    }
+
+    /// The trunk (decoder blocks writing over `cat`) gives block8 and, row by row through the
+    /// scratch, the final features of the full pass that keeps every stage, bit for bit; the
+    /// stages it does not keep are not offered.
+    #[test]
+    fn trunk_and_scratch_rows_equal_the_full_pass() {
+        for cfg in [ArchConfig::paper(), ArchConfig::edge()] {
+            let b = model(&cfg);
+            let f = cfg.feat_dim;
+            let mut ws = BackboneWorkspace::with_final_rows(&cfg, 300, 7);
+            let coords = crate::kernel_map::tests::random_coords(250, 9, 5);
+            let full = b.forward(&mut ws, &coords).unwrap().to_vec();
+            let b8 = ws.stage("block8").unwrap().1.to_vec();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let rows: Vec<u32> = vec![3, 0, 249, 17, 17, 100, 42];
+            let pick = |rows: &[u32]| {
+                rows.iter()
+                    .flat_map(|&r| full[r as usize * f..(r as usize + 1) * f].to_vec())
+                    .collect::<Vec<f32>>()
+            };
+            b.final_rows_to_scratch(&mut ws, &rows);
+            assert_eq!(bits(ws.final_scratch()), bits(&pick(&rows)));
+            b.forward_trunk(&mut ws, &coords).unwrap();
+            assert_eq!(bits(ws.stage("block8").unwrap().1), bits(&b8));
+            assert!(ws.stage("block5").is_none() && ws.stage("block7").is_none());
+            assert!(ws.stage("block4").is_some());
+            for r in rows.chunks(3) {
+                b.final_rows_to_scratch(&mut ws, r);
+                assert_eq!(bits(ws.final_scratch()), bits(&pick(r)));
+            }
+            let mut out = vec![0f32; rows.len() * f];
+            b.final_rows(&mut ws, &rows, &mut out);
+            assert_eq!(bits(&out), bits(&pick(&rows)));
         }
     }
 

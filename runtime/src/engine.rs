@@ -145,11 +145,9 @@ pub struct Engine {
     candidates: Vec<u32>,
     seeds: Seeds,
     seed_xyz: Vec<[f32; 3]>,
-    seed_feat: Vec<f32>,
-    /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds').
+    /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds'); their
+    /// final features go to the backbone's scratch, free once the trunk has run.
     rows: Vec<u32>,
-    /// Final features of one chunk of voxels (`FINAL_CHUNK × feat_dim`).
-    final_chunk: Vec<f32>,
     /// Keep every intermediate (full final features, all seeds' head buffers).
     keep: bool,
     grasps: Vec<Grasp>,
@@ -175,7 +173,7 @@ impl Engine {
             max_input_points: caps.max_input_points.max(1),
         };
         Ok(Engine {
-            bws: BackboneWorkspace::new(&cfg, n),
+            bws: BackboneWorkspace::with_final_rows(&cfg, n, FINAL_CHUNK.max(m)),
             hws: HeadsWorkspace::chunked(&cfg, n, CHUNK_SEEDS),
             voxelizer: Voxelizer::new(n, n),
             fps: Fps::new(n),
@@ -188,9 +186,7 @@ impl Engine {
             candidates: Vec::with_capacity(n),
             seeds: Seeds::new(),
             seed_xyz: Vec::with_capacity(m),
-            seed_feat: vec![0.0; m * cfg.feat_dim],
             rows: Vec::with_capacity(FINAL_CHUNK.max(m)),
-            final_chunk: vec![0.0; FINAL_CHUNK * cfg.feat_dim],
             keep: false,
             grasps: vec![Grasp::default(); m],
             len: 0,
@@ -294,7 +290,6 @@ impl Engine {
         lap(&mut self.timings, 2);
 
         // Graspable head per voxel: the points of a voxel share its feature.
-        let f = self.cfg.feat_dim;
         match self.keep {
             true => self
                 .heads
@@ -305,10 +300,10 @@ impl Engine {
                     let n = FINAL_CHUNK.min(nvox - v0);
                     self.rows.clear();
                     self.rows.extend(v0 as u32..(v0 + n) as u32);
-                    let out = &mut self.final_chunk[..n * f];
-                    self.backbone.final_rows(&mut self.bws, &self.rows, out);
+                    self.backbone
+                        .final_rows_to_scratch(&mut self.bws, &self.rows);
                     self.heads
-                        .graspable_at(&mut self.hws, out, n, v0)
+                        .graspable_at(&mut self.hws, self.bws.final_scratch(), n, v0)
                         .map_err(|e| DetectError::Internal(e.to_string()))?;
                 }
             }
@@ -343,20 +338,9 @@ impl Engine {
             self.seed_xyz.push(self.points[s as usize]);
             self.rows.push(inverse[s as usize]);
         }
-        let ms = self.seeds.len();
-        match self.keep {
-            true => {
-                let feats = full(&self.bws);
-                for (k, &v) in self.rows.iter().enumerate() {
-                    let v = v as usize;
-                    self.seed_feat[k * f..(k + 1) * f].copy_from_slice(&feats[v * f..(v + 1) * f]);
-                }
-            }
-            false => {
-                let out = &mut self.seed_feat[..ms * f];
-                self.backbone.final_rows(&mut self.bws, &self.rows, out);
-            }
-        }
+        // Copied from the full `final` stage when kept, else computed for the seeds only.
+        self.backbone
+            .final_rows_to_scratch(&mut self.bws, &self.rows);
         let m = self.seeds.len();
         self.stats.seeds = m;
         lap(&mut self.timings, 4);
@@ -364,7 +348,7 @@ impl Engine {
         self.timings[4].1 = self.timings[4].1.saturating_sub(t_seeds);
 
         self.heads
-            .run_seeds(&mut self.hws, &self.seed_xyz, &self.seed_feat[..m * f])
+            .run_seeds(&mut self.hws, &self.seed_xyz, self.bws.final_scratch())
             .map_err(|e| DetectError::Internal(e.to_string()))?;
         lap(&mut self.timings, 5);
 
