@@ -64,11 +64,23 @@ pub enum VoxelError {
 pub struct Voxelizer {
     max_points: usize,
     max_voxels: usize,
-    /// (key, point index), sorted per frame.
+    /// (key, point index), sorted per frame (when the box is too large for the radix sort).
     sorted: Vec<(u64, u32)>,
     coords: Vec<[i32; 3]>,
     inverse: Vec<u32>,
+    /// Each point's voxel coordinate.
+    point_coords: Vec<[i32; 3]>,
+    /// Radix sort: each point's row-major cell in the voxels' box, point indices, second
+    /// buffers, digit histogram.
+    cells: Vec<u32>,
+    order: Vec<u32>,
+    cells2: Vec<u32>,
+    order2: Vec<u32>,
+    hist: Vec<u32>,
 }
+
+/// Bits per radix digit of the cell sort (up to three passes, a 33-bit box).
+const DIGIT: u32 = 11;
 
 impl Voxelizer {
     pub fn new(max_points: usize, max_voxels: usize) -> Self {
@@ -78,6 +90,12 @@ impl Voxelizer {
             sorted: Vec::with_capacity(max_points),
             coords: Vec::with_capacity(max_voxels),
             inverse: Vec::with_capacity(max_points),
+            point_coords: Vec::with_capacity(max_points),
+            cells: Vec::with_capacity(max_points),
+            order: Vec::with_capacity(max_points),
+            cells2: Vec::with_capacity(max_points),
+            order2: Vec::with_capacity(max_points),
+            hist: vec![0; 1 << DIGIT],
         }
     }
 
@@ -96,7 +114,9 @@ impl Voxelizer {
         self.sorted.clear();
         self.coords.clear();
         self.inverse.clear();
+        self.point_coords.clear();
         let lim = MAX_ABS_COORD as f32;
+        let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
         for (i, p) in points.iter().enumerate() {
             let mut c = [0i32; 3];
             for a in 0..3 {
@@ -106,11 +126,93 @@ impl Voxelizer {
                     return Err(VoxelError::OutOfRange { index: i });
                 }
                 c[a] = v as i32;
+                lo[a] = lo[a].min(c[a]);
+                hi[a] = hi[a].max(c[a]);
             }
-            self.sorted.push((pack(c), i as u32));
+            self.point_coords.push(c);
         }
-        self.sorted.sort_unstable();
         self.inverse.resize(points.len(), 0);
+        if points.is_empty() {
+            return Ok(());
+        }
+        // Row-major cells of the box order like the packed keys (z, then y, then x), so a
+        // radix sort of the cells sorts the voxels; a box past 33 bits takes the key sort.
+        let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64 + 1) as u64);
+        let span = dims[0] as u128 * dims[1] as u128 * dims[2] as u128;
+        let bits = 128 - (span - 1).leading_zeros();
+        if bits > 3 * DIGIT || span > u32::MAX as u128 {
+            return self.voxelize_by_keys();
+        }
+        self.cells.clear();
+        self.cells.extend(self.point_coords.iter().map(|c| {
+            let r = [0, 1, 2].map(|a| (c[a] - lo[a]) as u64);
+            (r[0] + dims[0] * (r[1] + dims[1] * r[2])) as u32
+        }));
+        self.order.clear();
+        self.order.extend(0..points.len() as u32);
+        self.radix_sort(bits);
+        let mut last = u32::MAX;
+        let mut first = true;
+        for (&cell, &i) in self.cells.iter().zip(&self.order) {
+            if first || cell != last {
+                if self.coords.len() == self.max_voxels {
+                    let n = self.cells.windows(2).filter(|w| w[0] != w[1]).count() + 1;
+                    self.coords.clear();
+                    return Err(VoxelError::TooManyVoxels {
+                        n,
+                        cap: self.max_voxels,
+                    });
+                }
+                self.coords.push(self.point_coords[i as usize]);
+                last = cell;
+                first = false;
+            }
+            self.inverse[i as usize] = (self.coords.len() - 1) as u32;
+        }
+        Ok(())
+    }
+
+    /// Stable LSD radix sort of (`cells`, `order`) on the low `bits` bits; ends in those two.
+    fn radix_sort(&mut self, bits: u32) {
+        let n = self.cells.len();
+        self.cells2.clear();
+        self.cells2.resize(n, 0);
+        self.order2.clear();
+        self.order2.resize(n, 0);
+        let mask = (1u32 << DIGIT) - 1;
+        let mut shift = 0;
+        while shift < bits {
+            self.hist.fill(0);
+            for &c in &self.cells {
+                self.hist[((c >> shift) & mask) as usize] += 1;
+            }
+            let mut sum = 0;
+            for h in self.hist.iter_mut() {
+                let c = *h;
+                *h = sum;
+                sum += c;
+            }
+            for (&c, &o) in self.cells.iter().zip(&self.order) {
+                let at = &mut self.hist[((c >> shift) & mask) as usize];
+                self.cells2[*at as usize] = c;
+                self.order2[*at as usize] = o;
+                *at += 1;
+            }
+            std::mem::swap(&mut self.cells, &mut self.cells2);
+            std::mem::swap(&mut self.order, &mut self.order2);
+            shift += DIGIT;
+        }
+    }
+
+    /// The voxels from a sort of packed keys (any box); `point_coords` and `inverse` are sized.
+    fn voxelize_by_keys(&mut self) -> Result<(), VoxelError> {
+        self.sorted.extend(
+            self.point_coords
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (pack(c), i as u32)),
+        );
+        self.sorted.sort_unstable();
         let mut last = None;
         for &(k, i) in &self.sorted {
             if last != Some(k) {
@@ -182,6 +284,39 @@ mod tests {
         assert_eq!(c(3), [2, -3, 4]);
         let keys: Vec<u64> = v.coords().iter().map(|&c| pack(c)).collect();
         assert!(keys.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    /// The radix path (compact box) and the key sort (a box past 33 bits) give the same voxels.
+    #[test]
+    fn radix_and_key_sort_agree() {
+        let u = crate::golden::uniform(3, 3 * 3000);
+        let mut pts: Vec<[f32; 3]> = u
+            .chunks_exact(3)
+            .map(|c| {
+                [
+                    0.3 * c[0] as f32,
+                    0.2 * c[1] as f32,
+                    0.6 + 0.1 * c[2] as f32,
+                ]
+            })
+            .collect();
+        let mut a = Voxelizer::new(3001, 3001);
+        a.voxelize(&pts, 0.005).unwrap();
+        let mut b = Voxelizer::new(3001, 3001);
+        b.point_coords = a.point_coords.clone();
+        b.inverse.resize(pts.len(), 0);
+        b.voxelize_by_keys().unwrap();
+        assert_eq!((a.coords(), a.inverse()), (b.coords(), b.inverse()));
+        assert!(a.coords().len() > 1000);
+        // A far point makes the box too large for the radix sort: still sorted and unique.
+        pts.push([4000.0, -4000.0, 4000.0]);
+        a.voxelize(&pts, 0.005).unwrap();
+        let keys: Vec<u64> = a.coords().iter().map(|&c| pack(c)).collect();
+        assert!(keys.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(
+            a.coords()[a.inverse()[3000] as usize],
+            [800000, -800000, 800000]
+        );
     }
 
     #[test]
