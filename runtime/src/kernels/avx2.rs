@@ -6,7 +6,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
-use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_I8};
 use std::arch::x86_64::*;
 
 pub(crate) struct Avx2F32;
@@ -45,7 +45,7 @@ unsafe fn store8(cp: *mut f32, cols: usize, out: __m256, accumulate: bool) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn f32_tile<const MR: usize, const NV: usize>(
     kc: usize,
-    a: *const f32,
+    a: &[*const f32; MAX_MR],
     b: *const f32,
     c: &[*mut f32; MAX_MR],
     nvalid: usize,
@@ -59,7 +59,7 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
             bv[v] = _mm256_loadu_ps(bp.add(8 * v));
         }
         for r in 0..MR {
-            let av = _mm256_broadcast_ss(&*a.add(r * STRIP_F32 + p));
+            let av = _mm256_broadcast_ss(&*a[r].add(p));
             for v in 0..NV {
                 acc[r][v] = _mm256_fmadd_ps(av, bv[v], acc[r][v]);
             }
@@ -80,7 +80,7 @@ impl F32Kernel for Avx2F32 {
     unsafe fn tile(
         mr: usize,
         kc: usize,
-        a: *const f32,
+        a: &[*const f32; MAX_MR],
         b: *const f32,
         stride: usize,
         c: &[*mut f32; MAX_MR],

@@ -5,7 +5,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
-use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_I8};
 use std::arch::x86_64::*;
 
 pub(crate) struct Avx512F32;
@@ -24,7 +24,7 @@ fn mask16(cols: usize) -> __mmask16 {
 #[target_feature(enable = "avx512f")]
 unsafe fn f32_tile<const MR: usize, const NV: usize>(
     kc: usize,
-    a: *const f32,
+    a: &[*const f32; MAX_MR],
     b: *const f32,
     c: &[*mut f32; MAX_MR],
     nvalid: usize,
@@ -38,7 +38,7 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
             bv[v] = _mm512_loadu_ps(bp.add(16 * v));
         }
         for r in 0..MR {
-            let av = _mm512_set1_ps(*a.add(r * STRIP_F32 + p));
+            let av = _mm512_set1_ps(*a[r].add(p));
             for v in 0..NV {
                 acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
             }
@@ -65,7 +65,7 @@ impl F32Kernel for Avx512F32 {
     unsafe fn tile(
         mr: usize,
         kc: usize,
-        a: *const f32,
+        a: &[*const f32; MAX_MR],
         b: *const f32,
         stride: usize,
         c: &[*mut f32; MAX_MR],

@@ -11,15 +11,13 @@ use std::mem::MaybeUninit;
 
 /// Largest `MR` of any micro-kernel (the strip buffers are sized for it).
 pub(crate) const MAX_MR: usize = 32;
-/// f32 strip: `K` chunk (floats per row).
+/// f32: `K` chunk (floats per row).
 pub(crate) const KC_F32: usize = 512;
 /// int8 strip: `K` chunk (bytes per row), a multiple of [`I8_CHUNK_ALIGN`].
 pub(crate) const KC_I8: usize = 2048;
-/// Distance between strip rows: one cache line more than the chunk, so that the rows of a
-/// strip fall in different L1 sets (at exactly 2 KiB apart they share two of the 64 sets and
-/// evict each other).
-pub(crate) const STRIP_F32: usize = KC_F32 + 16;
-/// See [`STRIP_F32`] (bytes).
+/// Distance between int8 strip rows (bytes): one cache line more than the chunk, so that the
+/// rows of a strip fall in different L1 sets (at exactly 2 KiB apart they share two of the 64
+/// sets and evict each other).
 pub(crate) const STRIP_I8: usize = KC_I8 + 64;
 /// Every int8 kernel splits `K` at the same multiples of 64 bytes (the AMX tile depth), so the
 /// per-chunk float partials, and with them the results, are the same on every path.
@@ -31,8 +29,9 @@ pub(crate) fn packed_groups(cin: usize, kpad: usize) -> usize {
     cin.div_ceil(kpad) * kpad / 4
 }
 
-/// An f32 micro-kernel: `c[r][0..nvalid] (+)= Σ_p a[r·STRIP_F32 + p] · b[p·stride + j]` for
-/// `r < mr`, `p < kc`, where `stride` is `NR`, or `VW` for a panel no wider than one vector.
+/// An f32 micro-kernel: `c[r][0..nvalid] (+)= Σ_p a[r][p] · b[p·stride + j]` for `r < mr`,
+/// `p < kc`, where `stride` is `NR`, or `VW` for a panel no wider than one vector. The rows
+/// `a[r]` are read where they lie (the gathered input rows themselves): no strip copy.
 pub(crate) trait F32Kernel {
     const MR: usize;
     const NR: usize;
@@ -43,7 +42,7 @@ pub(crate) trait F32Kernel {
     unsafe fn tile(
         mr: usize,
         kc: usize,
-        a: *const f32,
+        a: &[*const f32; MAX_MR],
         b: *const f32,
         stride: usize,
         c: &[*mut f32; MAX_MR],
@@ -173,8 +172,6 @@ unsafe impl Send for Operands<'_> {}
 unsafe impl Sync for Operands<'_> {}
 
 #[repr(C, align(64))]
-struct StripF32([f32; MAX_MR * STRIP_F32]);
-#[repr(C, align(64))]
 struct StripI8([u8; MAX_MR * STRIP_I8]);
 
 /// Even split of `k` into chunks of at most `max` (rounded up to `align`): `(count, size)`.
@@ -220,8 +217,6 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
     rows: std::ops::Range<usize>,
     panels: std::ops::Range<usize>,
 ) {
-    let mut strip = MaybeUninit::<StripF32>::uninit();
-    let a = strip.as_mut_ptr() as *mut f32;
     let (nch, kcs) = chunks(cin, KC_F32, 1);
     let mut i0 = rows.start;
     while i0 < rows.end {
@@ -230,8 +225,9 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
         for c in 0..nch {
             let k0 = c * kcs;
             let kc = kcs.min(cin - k0);
+            let mut a = [std::ptr::null::<f32>(); MAX_MR];
             for r in 0..mr {
-                std::ptr::copy_nonoverlapping(xs[r].add(k0), a.add(r * STRIP_F32), kc);
+                a[r] = xs[r].add(k0);
             }
             for pj in panels.clone() {
                 let j0 = pj * K::NR;
@@ -242,7 +238,7 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
                 for r in 0..mr {
                     cs[r] = ys[r].add(j0);
                 }
-                K::tile(mr, kc, a, b, stride, &cs, w, ops.accumulate || c > 0);
+                K::tile(mr, kc, &a, b, stride, &cs, w, ops.accumulate || c > 0);
             }
         }
         i0 += mr;

@@ -36,7 +36,7 @@ pub fn gemm_f32(
     }
 }
 
-use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_F32, STRIP_I8};
+use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_I8};
 
 /// Lanes of the narrowest common SIMD register (SSE2 on x86-64, NEON on aarch64): the tiles
 /// below are written as operations on `[T; LANES]` rows, which LLVM's SLP vectoriser maps one to
@@ -62,7 +62,7 @@ const F32_NV: usize = PortableF32::NR / LANES;
 #[inline(never)]
 unsafe fn f32_tile<const MR: usize>(
     kc: usize,
-    a: *const f32,
+    a: &[*const f32; MAX_MR],
     b: *const f32,
     c: &[*mut f32; MAX_MR],
     nvalid: usize,
@@ -71,9 +71,7 @@ unsafe fn f32_tile<const MR: usize>(
     const NR: usize = PortableF32::NR;
     let mut s = [[[0f32; LANES]; F32_NV]; MR];
     let mut ar = [std::ptr::null::<f32>(); MR];
-    for r in 0..MR {
-        ar[r] = a.add(r * STRIP_F32);
-    }
+    ar.copy_from_slice(&a[..MR]);
     for p in 0..kc {
         // SAFETY: the panel holds `kc` rows of `NR` floats.
         let bp = &*(b.add(p * NR) as *const [[f32; LANES]; F32_NV]);
@@ -109,7 +107,7 @@ impl F32Kernel for PortableF32 {
     unsafe fn tile(
         mr: usize,
         kc: usize,
-        a: *const f32,
+        a: &[*const f32; MAX_MR],
         b: *const f32,
         _stride: usize,
         c: &[*mut f32; MAX_MR],
