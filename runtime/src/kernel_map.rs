@@ -140,47 +140,65 @@ impl KernelMap {
         let n = grid.cell.len();
         let half = self.kvol / 2;
         let mut off = [0i64; MAX_HALF];
-        let mut cur = [0usize; MAX_HALF];
-        for w in 0..half {
-            off[w] = grid.offset(kernel_offset(w, k, 1));
-            cur[w] = w * n;
+        for (w, o) in off[..half].iter_mut().enumerate() {
+            *o = grid.offset(kernel_offset(w, k, 1));
         }
-        let (off, cur) = (&off[..half], &mut cur[..half]);
+        let off = &off[..half];
         // The regions are written into the reserved capacity without zeroing it first (the
         // whole `half · n` would be written twice otherwise); only written pairs become part
         // of the vectors.
         assert!(self.inp.capacity() >= half * n && self.out.capacity() >= half * n);
-        let inp = self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32;
-        let out = self.out.spare_capacity_mut().as_mut_ptr() as *mut u32;
+        let inp = Rows(self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32);
+        let out = Rows(self.out.spare_capacity_mut().as_mut_ptr() as *mut u32);
         let cells = &grid.cells[..];
-        let mut done = 0;
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has the feature; the pointers have room for the regions.
-                done = unsafe { search_avx512(&grid.cell, cells, off, cur, inp, out) };
-            }
+        // Large sets split their voxels in two halves on the pool: the second half's hits of
+        // offset w start mid-region (`w·n + split`), and packing puts them after the first's.
+        let mut cur = [[0usize; MAX_HALF]; 2];
+        let parallel = half * n >= PARALLEL_LOOKUPS;
+        let split = if parallel { n / 2 / 16 * 16 } else { n };
+        for w in 0..half {
+            cur[0][w] = w * n;
+            cur[1][w] = w * n + split;
         }
-        for (i, &c) in grid.cell.iter().enumerate().skip(done) {
-            for (&o, at) in off.iter().zip(cur.iter_mut()) {
-                let j = cells[(c as i64 + o) as usize];
-                // SAFETY: `*at` stays inside region w, `[w·n, w·n + i]`, within the capacity.
-                unsafe {
-                    *inp.add(*at) = j.wrapping_sub(1);
-                    *out.add(*at) = i as u32;
-                }
-                *at += (j != 0) as usize;
-            }
-        }
-        let mut end = 0;
-        for (w, &at) in cur.iter().enumerate() {
-            let len = at - w * n;
-            // SAFETY: both ranges lie in the capacity; `end <= w·n`, `copy` allows overlap.
+        let [c0, c1] = &mut cur;
+        let (c0, c1) = (Rows(c0.as_mut_ptr()), Rows(c1.as_mut_ptr()));
+        let task = |t: usize| {
+            let (rows, cur) = if t == 0 {
+                (0..split, c0)
+            } else {
+                (split..n, c1)
+            };
+            // SAFETY: each task has its own cursors and writes only inside its part of every
+            // region (rows are disjoint; region w has room for n pairs).
             unsafe {
-                std::ptr::copy(inp.add(w * n), inp.add(end), len);
-                std::ptr::copy(out.add(w * n), out.add(end), len);
+                let cur = std::slice::from_raw_parts_mut(cur.get(), half);
+                search(&grid.cell, rows, cells, off, cur, inp.get(), out.get());
             }
-            end += len;
+        };
+        let ran = parallel
+            && crate::kernels::with_global_pool(|pool| match pool {
+                Some(pool) => {
+                    pool.run(2, &task);
+                    true
+                }
+                None => false,
+            });
+        if !ran {
+            task(0);
+            task(1);
+        }
+        let (inp, out) = (inp.get(), out.get());
+        let mut end = 0;
+        for w in 0..half {
+            for (from, to) in [(w * n, cur[0][w]), (w * n + split, cur[1][w])] {
+                let len = to - from;
+                // SAFETY: both ranges lie in the capacity; `end <= from`, `copy` allows overlap.
+                unsafe {
+                    std::ptr::copy(inp.add(from), inp.add(end), len);
+                    std::ptr::copy(out.add(from), out.add(end), len);
+                }
+                end += len;
+            }
             self.start.push(end);
         }
         // SAFETY: the first `end` elements were written above (the vectors were empty).
@@ -231,17 +249,67 @@ impl KernelMap {
     }
 }
 
-/// The voxel-major grid search of [`KernelMap::build_submanifold_grid`] on AVX-512, 16
-/// voxels at a time: one gather per offset, the hits compressed into the offset's region.
-/// Returns how many voxels it handled (a multiple of 16; the caller does the rest).
+/// Lookups (voxels × searched offsets) from which a grid search splits over the pool.
+const PARALLEL_LOOKUPS: usize = 1 << 18;
+
+/// A raw pointer the two search tasks share (each writes its own disjoint part).
+#[derive(Clone, Copy)]
+struct Rows<T>(*mut T);
+// SAFETY: only used for disjoint writes by the tasks of one `ThreadPool::run`.
+unsafe impl<T> Sync for Rows<T> {}
+unsafe impl<T> Send for Rows<T> {}
+
+impl<T> Rows<T> {
+    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
+    fn get(self) -> *mut T {
+        self.0
+    }
+}
+
+/// The voxel-major grid search of rows `rows`: for each voxel and searched offset, the
+/// neighbour's row is written at the offset's cursor, which advances only on a hit.
 ///
 /// # Safety
-/// The CPU has AVX-512F; `inp`/`out` have room for every region (`cur[w]` plus `n`), every
-/// `cell + off` indexes `cells`, and `cells.len()` fits an i32.
+/// `inp`/`out` have room at every cursor for one pair per row of `rows`, and every
+/// `cell + off` indexes `cells`.
+unsafe fn search(
+    cell: &[u32],
+    rows: std::ops::Range<usize>,
+    cells: &[u32],
+    off: &[i64],
+    cur: &mut [usize],
+    inp: *mut u32,
+    out: *mut u32,
+) {
+    let mut first = rows.start;
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            first = search_avx512(cell, rows.clone(), cells, off, cur, inp, out);
+        }
+    }
+    for i in first..rows.end {
+        let c = cell[i];
+        for (&o, at) in off.iter().zip(cur.iter_mut()) {
+            let j = cells[(c as i64 + o) as usize];
+            *inp.add(*at) = j.wrapping_sub(1);
+            *out.add(*at) = i as u32;
+            *at += (j != 0) as usize;
+        }
+    }
+}
+
+/// [`search`] on AVX-512, 16 voxels at a time: one gather per offset, the hits
+/// compress-stored at the offset's cursor. Returns the first row it did not handle (the
+/// caller does the last < 16).
+///
+/// # Safety
+/// As [`search`], and the CPU has AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn search_avx512(
     cell: &[u32],
+    rows: std::ops::Range<usize>,
     cells: &[u32],
     off: &[i64],
     cur: &mut [usize],
@@ -250,25 +318,26 @@ unsafe fn search_avx512(
 ) -> usize {
     use std::arch::x86_64::*;
     if cells.len() > i32::MAX as usize {
-        return 0;
+        return rows.start;
     }
-    let full = cell.len() / 16 * 16;
     let one = _mm512_set1_epi32(1);
     let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     let base = cells.as_ptr() as *const i32;
-    for i0 in (0..full).step_by(16) {
+    let mut i0 = rows.start;
+    while i0 + 16 <= rows.end {
         let c = _mm512_loadu_si512(cell.as_ptr().add(i0) as *const _);
-        let rows = _mm512_add_epi32(_mm512_set1_epi32(i0 as i32), lanes);
+        let ids = _mm512_add_epi32(_mm512_set1_epi32(i0 as i32), lanes);
         for (&o, at) in off.iter().zip(cur.iter_mut()) {
             let idx = _mm512_add_epi32(c, _mm512_set1_epi32(o as i32));
             let j = _mm512_i32gather_epi32::<4>(idx, base);
             let hit = _mm512_test_epi32_mask(j, j);
             _mm512_mask_compressstoreu_epi32(inp.add(*at) as *mut _, hit, _mm512_sub_epi32(j, one));
-            _mm512_mask_compressstoreu_epi32(out.add(*at) as *mut _, hit, rows);
+            _mm512_mask_compressstoreu_epi32(out.add(*at) as *mut _, hit, ids);
             *at += hit.count_ones() as usize;
         }
+        i0 += 16;
     }
-    full
+    i0
 }
 
 /// Dense lookup over the padded bounding box of one coordinate set, in stride units: cell →
@@ -758,6 +827,26 @@ pub(crate) mod tests {
         }
         // The grid is left clean for the next frame.
         assert!(g.grid.cells.iter().all(|&c| c == 0));
+    }
+
+    /// A set large enough for the search to split over the pool gives the merge join's maps.
+    #[test]
+    fn split_grid_search_matches_the_merge_join() {
+        let coords = random_coords(6000, 14, 4);
+        let subm = [(0, 5), (0, 3), (1, 3)];
+        let mut g = CoordHierarchy::new(2, 6000, &subm);
+        let mut m = CoordHierarchy::with_grid(2, 6000, &subm, 0);
+        g.build(&coords).unwrap();
+        m.build(&coords).unwrap();
+        assert!(62 * 6000 >= PARALLEL_LOOKUPS);
+        for (l, k) in subm {
+            let (a, b) = (g.submanifold(l, k), m.submanifold(l, k));
+            assert_eq!(
+                (&a.start, &a.inp, &a.out),
+                (&b.start, &b.inp, &b.out),
+                "{l} {k}"
+            );
+        }
     }
 
     #[test]
