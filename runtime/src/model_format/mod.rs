@@ -271,7 +271,12 @@ enum Storage {
     Memory(Vec<u8>),
     /// A model file ([`Model::load`]): read again, tensor by tensor, when a layer is asked for,
     /// so a process never holds the whole file next to the packed weights built from it.
-    File { file: Mutex<File>, path: PathBuf },
+    File {
+        file: Mutex<File>,
+        path: PathBuf,
+        /// Modification time at loading: a file rewritten since is refused when read.
+        modified: Option<std::time::SystemTime>,
+    },
 }
 
 /// A loaded, validated model file: the config and the location of every tensor;
@@ -461,8 +466,9 @@ fn check_length(len: usize) -> Result<(), FormatError> {
 
 impl Model {
     /// Reads and validates a model file. The file is read once, a piece at a time, to check
-    /// everything; it stays open, and each layer is read again when it is asked for (and its
-    /// values checked again), so the whole file is never held in memory.
+    /// everything; it stays open, and each layer is read again when it is asked for, so the
+    /// whole file is never held in memory. A file changed since (size or modification time)
+    /// is refused then, and the values read are checked again.
     pub fn load(path: &Path) -> Result<Model, FormatError> {
         let with_path = |e: FormatError| match e {
             FormatError::Invalid(m) => invalid(format!("{}: {m}", path.display())),
@@ -472,7 +478,8 @@ impl Model {
             invalid(format!("cannot {what} {}: {e}", path.display()))
         };
         let mut file = File::open(path).map_err(|e| io("open", e))?;
-        let len = file.metadata().map_err(|e| io("stat", e))?.len() as usize;
+        let stat = file.metadata().map_err(|e| io("stat", e))?;
+        let len = stat.len() as usize;
         check_length(len).map_err(with_path)?;
         let mut first8 = [0u8; 8];
         file.read_exact(&mut first8).map_err(|e| io("read", e))?;
@@ -484,6 +491,7 @@ impl Model {
         let data = Storage::File {
             file: Mutex::new(file),
             path: path.to_path_buf(),
+            modified: stat.modified().ok(),
         };
         Self::from_metadata(meta, n, len, data).map_err(with_path)
     }
@@ -637,13 +645,18 @@ impl Model {
         use std::io::{Seek, SeekFrom};
         match &self.data {
             Storage::Memory(b) => Ok(&b[start..end]),
-            Storage::File { file, path } => {
+            Storage::File {
+                file,
+                path,
+                modified,
+            } => {
                 let io = |e: std::io::Error| {
                     tensor_err(name, format!("cannot read {}: {e}", path.display()))
                 };
                 let mut f = file.lock().unwrap_or_else(|p| p.into_inner());
-                let now = f.metadata().map_err(io)?.len();
-                if now != self.len as u64 {
+                let stat = f.metadata().map_err(io)?;
+                let now = stat.len();
+                if now != self.len as u64 || stat.modified().ok() != *modified {
                     return Err(tensor_err(
                         name,
                         format!(
@@ -1507,17 +1520,22 @@ mod tests {
                     _ => panic!("{}: dtypes differ", s.name),
                 }
             }
-            // Changed on disk after loading: a NaN where a weight was, then a shorter file.
+            // Changed on disk after loading: rewritten in place (same size, valid values, a new
+            // modification time), then shorter.
             let spec = layer_spec(&ArchConfig::edge(), "view.conv1");
             let e = &file.tensors["view.conv1.bias"];
             let mut changed = bytes.to_vec();
-            changed[e.start..e.start + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+            changed[e.start..e.start + 4].copy_from_slice(&0.5f32.to_le_bytes());
             std::fs::write(&f.0, &changed).unwrap();
+            let later = std::time::SystemTime::now() + std::time::Duration::from_secs(5);
+            std::fs::File::options()
+                .write(true)
+                .open(&f.0)
+                .unwrap()
+                .set_modified(later)
+                .unwrap();
             let err = file.read_layer(&spec).unwrap_err().to_string();
-            assert_eq!(
-                err,
-                "tensor `view.conv1.bias`: value [0] = NaN is not finite"
-            );
+            assert!(err.contains("changed since it was loaded"), "{err}");
             std::fs::write(&f.0, &bytes[..bytes.len() - 1]).unwrap();
             let err = file.read_layer(&spec).unwrap_err().to_string();
             assert!(err.contains("changed since it was loaded"), "{err}");
