@@ -156,9 +156,10 @@ impl KernelMap {
         let mut cur = [[0usize; MAX_HALF]; 2];
         let parallel = half * n >= PARALLEL_LOOKUPS;
         let split = if parallel { n / 2 / 16 * 16 } else { n };
-        for w in 0..half {
-            cur[0][w] = w * n;
-            cur[1][w] = w * n + split;
+        let [a, b] = &mut cur;
+        for (w, (a, b)) in a.iter_mut().zip(b.iter_mut()).take(half).enumerate() {
+            *a = w * n;
+            *b = w * n + split;
         }
         let [c0, c1] = &mut cur;
         let (c0, c1) = (Rows(c0.as_mut_ptr()), Rows(c1.as_mut_ptr()));
@@ -189,8 +190,8 @@ impl KernelMap {
         }
         let (inp, out) = (inp.get(), out.get());
         let mut end = 0;
-        for w in 0..half {
-            for (from, to) in [(w * n, cur[0][w]), (w * n + split, cur[1][w])] {
+        for (w, (&a, &b)) in cur[0].iter().zip(&cur[1]).take(half).enumerate() {
+            for (from, to) in [(w * n, a), (w * n + split, b)] {
                 let len = to - from;
                 // SAFETY: both ranges lie in the capacity; `end <= from`, `copy` allows overlap.
                 unsafe {
@@ -288,8 +289,7 @@ unsafe fn search(
             first = search_avx512(cell, rows.clone(), cells, off, cur, inp, out);
         }
     }
-    for i in first..rows.end {
-        let c = cell[i];
+    for (i, &c) in cell.iter().enumerate().take(rows.end).skip(first) {
         for (&o, at) in off.iter().zip(cur.iter_mut()) {
             let j = cells[(c as i64 + o) as usize];
             *inp.add(*at) = j.wrapping_sub(1);
@@ -838,7 +838,7 @@ pub(crate) mod tests {
         let mut m = CoordHierarchy::with_grid(2, 6000, &subm, 0);
         g.build(&coords).unwrap();
         m.build(&coords).unwrap();
-        assert!(62 * 6000 >= PARALLEL_LOOKUPS);
+        const { assert!(62 * 6000 >= PARALLEL_LOOKUPS) };
         for (l, k) in subm {
             let (a, b) = (g.submanifold(l, k), m.submanifold(l, k));
             assert_eq!(
