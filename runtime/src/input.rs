@@ -285,17 +285,7 @@ impl CropMask {
         let inf = f32::INFINITY;
         let b = workspace.unwrap_or([-inf, inf, -inf, inf, -inf, inf]);
         if stride == 1 {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the feature.
-                    unsafe { mark_avx512(&cloud[..n], &b, &mut self.bits) }?;
-                } else {
-                    mark(&cloud[..n], 1, n, &b, &mut self.bits)?;
-                }
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            mark(&cloud[..n], 1, n, &b, &mut self.bits)?;
+            mark_split(&cloud[..n], &b, &mut self.bits)?;
             if let Some(i) = cloud[n..].iter().position(|p| !finite(p)) {
                 return Err(n + i);
             }
@@ -390,6 +380,71 @@ fn mark(
         bits[k / 64] |= (keep(p, b) as u64) << (k % 64);
     }
     Ok(())
+}
+
+/// Clouds from which the marking splits in two halves over the pool.
+const PARALLEL_POINTS: usize = 1 << 16;
+
+/// The bit words the two marking tasks share (each writes its own words).
+#[derive(Clone, Copy)]
+struct Words(*mut u64);
+// SAFETY: only used for disjoint writes by the tasks of one `ThreadPool::run`.
+unsafe impl Sync for Words {}
+unsafe impl Send for Words {}
+
+impl Words {
+    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
+    fn get(self) -> *mut u64 {
+        self.0
+    }
+}
+
+/// [`mark`] with stride 1 on the widest vectors the CPU has; a large cloud in two halves
+/// (split on a word boundary) on the pool. `Err` is the first non-finite index either way.
+fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), usize> {
+    let n = cloud.len();
+    let one = |c: &[[f32; 3]], bits: &mut [u64]| -> Result<(), usize> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the feature.
+                return unsafe { mark_avx512(c, b, bits) };
+            }
+        }
+        mark(c, 1, c.len(), b, bits)
+    };
+    if n < PARALLEL_POINTS {
+        return one(cloud, bits);
+    }
+    let split = n / 2 / 64 * 64;
+    let (lo, hi) = bits.split_at_mut(split / 64);
+    let bad = std::sync::atomic::AtomicUsize::new(usize::MAX);
+    let (wl, wh) = (Words(lo.as_mut_ptr()), Words(hi.as_mut_ptr()));
+    let (nl, nh) = (lo.len(), hi.len());
+    let task = |t: usize| {
+        let (at, w, len) = if t == 0 { (0, wl, nl) } else { (split, wh, nh) };
+        let end = if t == 0 { split } else { n };
+        // SAFETY: the two tasks write the two disjoint halves of `bits`.
+        let words = unsafe { std::slice::from_raw_parts_mut(w.get(), len) };
+        if let Err(i) = one(&cloud[at..end], words) {
+            bad.fetch_min(at + i, std::sync::atomic::Ordering::Relaxed);
+        }
+    };
+    let ran = crate::kernels::with_global_pool(|pool| match pool {
+        Some(pool) => {
+            pool.run(2, &task);
+            true
+        }
+        None => false,
+    });
+    if !ran {
+        task(0);
+        task(1);
+    }
+    match bad.into_inner() {
+        usize::MAX => Ok(()),
+        i => Err(i),
+    }
 }
 
 /// [`mark`] for stride 1 on AVX-512: 16 points (three vectors) at a time, deinterleaved by
@@ -1377,6 +1432,34 @@ mod tests {
         ];
         assert_eq!(mark(&bad, 1, bad.len(), &all, &mut vec![0; 100]), Err(3));
         assert!(cloud.iter().any(|p| !keep(p, &ws)) && cloud.iter().any(|p| keep(p, &ws)));
+    }
+
+    /// A cloud large enough to be marked in two halves on the pool.
+    #[test]
+    fn crop_mask_split_over_the_pool() {
+        let n = PARALLEL_POINTS * 2 + 77;
+        let u = crate::golden::uniform(6, 3 * n);
+        let mut cloud: Vec<[f32; 3]> = u
+            .chunks_exact(3)
+            .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32])
+            .collect();
+        for i in (0..n).step_by(101) {
+            cloud[i] = [0.0; 3];
+        }
+        let ws = [-0.5, 0.25, -0.5, 0.5, -0.2, 0.75];
+        let want: Vec<usize> = (0..n).filter(|&i| keep(&cloud[i], &ws)).collect();
+        let mut m = CropMask::new(n);
+        assert_eq!(m.build(&cloud, 1, Some(ws)), Ok(want.len()));
+        assert!(m.iter().eq(want.iter().copied()));
+        for c in (0..want.len()).step_by(97) {
+            assert_eq!(m.nth(c), want[c]);
+        }
+        cloud[n - 5][1] = f32::NAN;
+        assert_eq!(m.build(&cloud, 1, None), Err(n - 5));
+        cloud[n / 2 - 1][0] = f32::INFINITY;
+        assert_eq!(m.build(&cloud, 1, None), Err(n / 2 - 1));
+        cloud[3][2] = f32::NAN;
+        assert_eq!(m.build(&cloud, 1, None), Err(3));
     }
 
     #[test]
