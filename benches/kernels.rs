@@ -76,11 +76,12 @@ fn paths() -> Vec<Path> {
         .collect()
 }
 
-/// The paths with a kernel of their own for f32 (AMX runs f32 on the AVX-512 kernel) or int8.
+/// The paths with a kernel of their own for f32 (AMX and AVX-VNNI run f32 on the AVX-512 and
+/// AVX2 kernels) or int8.
 fn paths_for(int8: bool) -> Vec<Path> {
     paths()
         .into_iter()
-        .filter(|&p| int8 || p != Path::Amx)
+        .filter(|&p| int8 || !matches!(p, Path::Amx | Path::AvxVnni))
         .collect()
 }
 

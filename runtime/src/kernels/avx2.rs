@@ -1,5 +1,7 @@
-//! AVX2+FMA micro-kernels: f32 6×16 (12 ymm accumulators, the classic Haswell shape) and int8
-//! 4×16 with `pmaddubsw`+`pmaddwd`. `pmaddubsw` multiplies u8 by i8 and saturates pair sums in
+//! AVX2+FMA micro-kernels: f32 6×16 (12 ymm accumulators, the classic Haswell shape), int8
+//! 6×16 with AVX-VNNI `vpdpbusd` on ymm where the CPU has it (Alder Lake and later: 32 MACs per
+//! instruction on `u8 = i8 + 128` activations, the excess `128·Σq` subtracted at the end, as
+//! on AVX-512 VNNI), else int8 4×16 with `pmaddubsw`+`pmaddwd`. `pmaddubsw` multiplies u8 by i8 and saturates pair sums in
 //! i16, so it is fed `|w|` (u8, ≤ 128) and `sign(a, w)` (i8, |a| ≤ 127): each pair sum is at most
 //! 2·128·127 = 32512 < 32767, hence exact for every int8 weight including −128.
 
@@ -10,6 +12,7 @@ use super::driver::{F32Kernel, I8Kernel, MAX_MR, STRIP_I8};
 use std::arch::x86_64::*;
 
 pub(crate) struct Avx2F32;
+pub(crate) struct AvxVnniI8;
 pub(crate) struct Avx2I8;
 
 /// `MASKS[8 - n..][..8]` selects the first `n` lanes.
@@ -183,7 +186,89 @@ impl I8Kernel for Avx2I8 {
         absmax_avx2(x, n)
     }
     unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        quantize_avx2(x, n, inv, dst)
+        quantize_avx2(x, n, inv, 0, dst)
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma,avxvnni")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn vnni_tile<const MR: usize, const NV: usize>(
+    groups: usize,
+    a: *const u8,
+    b: *const i8,
+    c: &[*mut f32; MAX_MR],
+    nvalid: usize,
+    accumulate: bool,
+    sa: &[f32; MAX_MR],
+    sw: *const f32,
+    corr: *const i32,
+) {
+    let mut acc = [[_mm256_setzero_si256(); NV]; MR];
+    let mut bp = b;
+    for g in 0..groups {
+        let mut bv = [_mm256_setzero_si256(); NV];
+        for v in 0..NV {
+            bv[v] = _mm256_loadu_si256(bp.add(32 * v) as *const __m256i);
+        }
+        for r in 0..MR {
+            let av =
+                _mm256_set1_epi32((a.add(r * STRIP_I8 + 4 * g) as *const i32).read_unaligned());
+            for v in 0..NV {
+                acc[r][v] = _mm256_dpbusd_avx_epi32(acc[r][v], av, bv[v]);
+            }
+        }
+        bp = bp.add(32 * NV);
+    }
+    for v in 0..NV {
+        let swv = _mm256_loadu_ps(sw.add(8 * v));
+        let cv = _mm256_loadu_si256(corr.add(8 * v) as *const __m256i);
+        for r in 0..MR {
+            let sc = _mm256_mul_ps(_mm256_set1_ps(sa[r]), swv);
+            let d = _mm256_sub_epi32(acc[r][v], cv);
+            let out = _mm256_mul_ps(_mm256_cvtepi32_ps(d), sc);
+            store8(c[r].add(8 * v), nvalid - 8 * v, out, accumulate);
+        }
+    }
+}
+
+impl I8Kernel for AvxVnniI8 {
+    const MR: usize = 6;
+    const NR: usize = 16;
+    const VW: usize = 8;
+    const XOR: u8 = 0x80;
+    unsafe fn tile(
+        mr: usize,
+        groups: usize,
+        a: *const u8,
+        b: *const i8,
+        stride: usize,
+        c: &[*mut f32; MAX_MR],
+        nvalid: usize,
+        accumulate: bool,
+        sa: &[f32; MAX_MR],
+        sw: *const f32,
+        corr: *const i32,
+    ) {
+        macro_rules! go {
+            ($nv:literal; $($m:literal)*) => {
+                match mr {
+                    $($m => vnni_tile::<$m, $nv>(groups, a, b, c, nvalid, accumulate, sa, sw, corr),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        if stride == 16 {
+            go!(2; 1 2 3 4 5 6)
+        } else {
+            go!(1; 1 2 3 4 5 6)
+        }
+    }
+    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
+        absmax_avx2(x, n)
+    }
+    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+        quantize_avx2(x, n, inv, 0x80, dst)
     }
 }
 
@@ -193,11 +278,11 @@ unsafe fn absmax_avx2(x: *const f32, n: usize) -> f32 {
 }
 
 #[target_feature(enable = "avx2,fma")]
-unsafe fn quantize_avx2(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+unsafe fn quantize_avx2(x: *const f32, n: usize, inv: f32, xor: u8, dst: *mut u8) {
     super::int8::quantize(
         std::slice::from_raw_parts(x, n),
         inv,
-        0,
+        xor,
         std::slice::from_raw_parts_mut(dst, n),
     )
 }

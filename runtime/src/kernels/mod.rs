@@ -1,12 +1,12 @@
 //! Matrix kernels. Weights are packed once at load time into a [`PackedMatrix`]; every layer of the
 //! backbone and the heads multiplies through it, so the kernel choice (portable, AVX2+FMA,
-//! AVX-512/VNNI, AMX) is made in one place.
+//! AVX-VNNI, AVX-512/VNNI, AMX) is made in one place.
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
 //!
 //! - The instruction set is detected once ([`default_path`], overridable with
-//!   `ECONGRASP_KERNEL=portable|avx2|avx512|amx`); a matrix is packed for one [`Path`] and always runs
+//!   `ECONGRASP_KERNEL=portable|avx2|avx-vnni|avx512|amx`); a matrix is packed for one [`Path`] and always runs
 //!   on it, so tests and benches can build the same weights for several paths side by side.
 //! - f32 matrices run the f32 micro-kernels; matrices built with [`PackedMatrix::from_i8`] run
 //!   the int8 kernels (per-row activation quantisation, see [`int8`]), never a dequantised copy.
@@ -53,6 +53,8 @@ pub enum Path {
     Portable,
     /// AVX2 + FMA (f32) and AVX2 `pmaddubsw` (int8).
     Avx2,
+    /// AVX2 + FMA (f32) and AVX-VNNI `vpdpbusd` on ymm (int8): AVX2 CPUs from Alder Lake on.
+    AvxVnni,
     /// AVX-512F (f32) and AVX-512 VNNI `vpdpbusd` (int8; AVX2 int8 where VNNI is missing).
     Avx512,
     /// AVX-512F (f32) and AMX `tdpbssd` tiles (int8), on CPUs whose OS grants AMX state.
@@ -61,7 +63,13 @@ pub enum Path {
 
 impl Path {
     /// All paths, slowest first.
-    pub const ALL: [Path; 4] = [Path::Portable, Path::Avx2, Path::Avx512, Path::Amx];
+    pub const ALL: [Path; 5] = [
+        Path::Portable,
+        Path::Avx2,
+        Path::AvxVnni,
+        Path::Avx512,
+        Path::Amx,
+    ];
 
     /// Whether this CPU can run the path's f32 kernels.
     pub fn supported(self) -> bool {
@@ -69,6 +77,8 @@ impl Path {
             Path::Portable => true,
             #[cfg(target_arch = "x86_64")]
             Path::Avx2 => cpu().avx2_fma,
+            #[cfg(target_arch = "x86_64")]
+            Path::AvxVnni => cpu().avx2_fma && cpu().avxvnni,
             #[cfg(target_arch = "x86_64")]
             Path::Avx512 => cpu().avx512f && cpu().avx2_fma,
             #[cfg(target_arch = "x86_64")]
@@ -83,16 +93,18 @@ impl Path {
         match self {
             Path::Portable => "portable",
             Path::Avx2 => "avx2",
+            Path::AvxVnni => "avx-vnni",
             Path::Avx512 => "avx512",
             Path::Amx => "amx",
         }
     }
 
-    /// Parses `portable`, `avx2`, `avx512` or `amx` (case-insensitive).
+    /// Parses `portable`, `avx2`, `avx-vnni`, `avx512` or `amx` (case-insensitive).
     pub fn parse(s: &str) -> Option<Path> {
         match s.trim().to_ascii_lowercase().as_str() {
             "portable" | "scalar" | "generic" => Some(Path::Portable),
             "avx2" | "avx2-fma" => Some(Path::Avx2),
+            "avx-vnni" | "avxvnni" | "avx2-vnni" => Some(Path::AvxVnni),
             "avx512" | "avx-512" | "avx512-vnni" | "avx512f" => Some(Path::Avx512),
             "amx" | "avx512-amx" | "amx-int8" => Some(Path::Amx),
             _ => None,
@@ -104,20 +116,24 @@ impl Path {
         match self {
             Path::Portable => Int8Kernel::Portable,
             Path::Avx2 => Int8Kernel::Avx2,
+            Path::AvxVnni => Int8Kernel::AvxVnni,
             Path::Avx512 if cpu().avx512vnni => Int8Kernel::Avx512Vnni,
+            Path::Avx512 if cpu().avxvnni => Int8Kernel::AvxVnni,
             Path::Avx512 => Int8Kernel::Avx2,
             Path::Amx => Int8Kernel::Amx,
         }
     }
 
     /// Descriptive name of the f32 and int8 kernels of this path on this CPU:
-    /// `"avx512-amx"`, `"avx512-vnni"`, `"avx512"` (int8 on AVX2), `"avx2-fma"` or `"portable"`.
+    /// `"avx512-amx"`, `"avx512-vnni"`, `"avx512"` (int8 on AVX2 or AVX-VNNI), `"avx2-vnni"`,
+    /// `"avx2-fma"` or `"portable"`.
     pub fn describe(self) -> &'static str {
         match (self, self.int8_kernel()) {
             (Path::Amx, _) => "avx512-amx",
             (Path::Avx512, Int8Kernel::Avx512Vnni) => "avx512-vnni",
             (Path::Avx512, _) => "avx512",
             (Path::Avx2, _) => "avx2-fma",
+            (Path::AvxVnni, _) => "avx2-vnni",
             (Path::Portable, _) => "portable",
         }
     }
@@ -136,6 +152,7 @@ impl Path {
 enum Int8Kernel {
     Portable,
     Avx2,
+    AvxVnni,
     Avx512Vnni,
     Amx,
 }
@@ -145,6 +162,7 @@ struct CpuFeatures {
     avx2_fma: bool,
     avx512f: bool,
     avx512vnni: bool,
+    avxvnni: bool,
 }
 
 fn cpu() -> CpuFeatures {
@@ -159,6 +177,7 @@ fn cpu() -> CpuFeatures {
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("avx512vl")
                     && is_x86_feature_detected!("avx512vnni"),
+                avxvnni: is_x86_feature_detected!("avxvnni"),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -169,7 +188,7 @@ fn cpu() -> CpuFeatures {
 }
 
 /// The path new matrices are packed for: the best this CPU supports, or `ECONGRASP_KERNEL`
-/// (`portable`, `avx2`, `avx512`, `amx`) when set; a request the CPU cannot run falls back to the best
+/// (`portable`, `avx2`, `avx-vnni`, `avx512`, `amx`) when set; a request the CPU cannot run falls back to the best
 /// supported path below it, with a warning on stderr. Decided once per process.
 pub fn default_path() -> Path {
     static PATH: OnceLock<Path> = OnceLock::new();
@@ -181,7 +200,7 @@ pub fn default_path() -> Path {
         match Path::parse(&req) {
             None => {
                 eprintln!(
-                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx512|amx; using {}",
+                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx-vnni|avx512|amx; using {}",
                     best.name()
                 );
                 best
@@ -298,7 +317,7 @@ fn f32_geometry(path: Path) -> (usize, usize, usize) {
     match path {
         Path::Portable => g!(portable::PortableF32),
         #[cfg(target_arch = "x86_64")]
-        Path::Avx2 => g!(avx2::Avx2F32),
+        Path::Avx2 | Path::AvxVnni => g!(avx2::Avx2F32),
         #[cfg(target_arch = "x86_64")]
         Path::Avx512 | Path::Amx => g!(avx512::Avx512F32),
         #[allow(unreachable_patterns)]
@@ -317,6 +336,8 @@ fn i8_geometry(k: Int8Kernel) -> (usize, usize, usize, usize) {
         Int8Kernel::Portable => g!(portable::PortableI8),
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx2 => g!(avx2::Avx2I8),
+        #[cfg(target_arch = "x86_64")]
+        Int8Kernel::AvxVnni => g!(avx2::AvxVnniI8),
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx512Vnni => g!(avx512::Avx512Vnni),
         #[cfg(target_arch = "x86_64")]
@@ -415,10 +436,11 @@ impl PackedMatrix {
     pub fn kernel_name(&self) -> &'static str {
         match (&self.data, self.path) {
             (Packed::F32(_), Path::Portable) => "portable-f32",
-            (Packed::F32(_), Path::Avx2) => "avx2-fma-f32",
+            (Packed::F32(_), Path::Avx2 | Path::AvxVnni) => "avx2-fma-f32",
             (Packed::F32(_), Path::Avx512 | Path::Amx) => "avx512-f32",
             (Packed::I8(Int8Kernel::Portable, _), _) => "portable-int8",
             (Packed::I8(Int8Kernel::Avx2, _), _) => "avx2-int8",
+            (Packed::I8(Int8Kernel::AvxVnni, _), _) => "avx-vnni-int8",
             (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => "avx512-vnni-int8",
             (Packed::I8(Int8Kernel::Amx, _), _) => "amx-int8",
         }
@@ -605,7 +627,7 @@ impl PackedMatrix {
                 gemm_f32::<portable::PortableF32>(b.as_slice(), ci, co, ops, rows, panels)
             }
             #[cfg(target_arch = "x86_64")]
-            (Packed::F32(b), Path::Avx2) => {
+            (Packed::F32(b), Path::Avx2 | Path::AvxVnni) => {
                 gemm_f32::<avx2::Avx2F32>(b.as_slice(), ci, co, ops, rows, panels)
             }
             #[cfg(target_arch = "x86_64")]
@@ -620,6 +642,10 @@ impl PackedMatrix {
                     }
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx2 => gemm_i8::<avx2::Avx2I8>(q, s, c, ci, co, ops, rows, panels),
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::AvxVnni => {
+                        gemm_i8::<avx2::AvxVnniI8>(q, s, c, ci, co, ops, rows, panels)
+                    }
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx512Vnni => {
                         gemm_i8::<avx512::Avx512Vnni>(q, s, c, ci, co, ops, rows, panels)
@@ -728,6 +754,10 @@ impl PackedMatrix {
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx2 => {
                         driver::quantize_rows::<avx2::Avx2I8>(xp, n, ci, qp, stride, sp)
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    Int8Kernel::AvxVnni => {
+                        driver::quantize_rows::<avx2::AvxVnniI8>(xp, n, ci, qp, stride, sp)
                     }
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx512Vnni => {

@@ -408,6 +408,7 @@ fn kernels_path_names_and_override_parse() {
     assert_eq!(Path::parse("AVX2"), Some(Path::Avx2));
     assert_eq!(Path::parse("avx512"), Some(Path::Avx512));
     assert_eq!(Path::parse("amx"), Some(Path::Amx));
+    assert_eq!(Path::parse("avx-vnni"), Some(Path::AvxVnni));
     assert_eq!(Path::parse("portable"), Some(Path::Portable));
     assert_eq!(Path::parse("neon"), None);
     assert!(Path::best().supported());
