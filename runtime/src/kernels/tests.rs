@@ -419,6 +419,7 @@ fn kernels_path_names_and_override_parse() {
             "avx512-amx",
             "avx512-vnni",
             "avx512",
+            "avx2-vnni",
             "avx2-fma",
             "portable"
         ]
