@@ -145,9 +145,12 @@ pub struct Engine {
     candidates: Vec<u32>,
     seeds: Seeds,
     seed_xyz: Vec<[f32; 3]>,
-    /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds'); their
-    /// final features go to the backbone's scratch, free once the trunk has run.
+    /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds').
     rows: Vec<u32>,
+    /// Final features of one chunk of voxels (`FINAL_CHUNK × feat_dim`). The seeds' go to the
+    /// backbone's scratch instead (free once the trunk has run); the chunks have a buffer of
+    /// their own, small, which measured faster than the scratch (about 1 ms per frame).
+    final_chunk: Vec<f32>,
     /// Keep every intermediate (full final features, all seeds' head buffers).
     keep: bool,
     grasps: Vec<Grasp>,
@@ -173,7 +176,7 @@ impl Engine {
             max_input_points: caps.max_input_points.max(1),
         };
         Ok(Engine {
-            bws: BackboneWorkspace::with_final_rows(&cfg, n, FINAL_CHUNK.max(m)),
+            bws: BackboneWorkspace::with_final_rows(&cfg, n, m),
             hws: HeadsWorkspace::chunked(&cfg, n, CHUNK_SEEDS),
             voxelizer: Voxelizer::new(n, n),
             fps: Fps::new(n),
@@ -187,6 +190,7 @@ impl Engine {
             seeds: Seeds::new(),
             seed_xyz: Vec::with_capacity(m),
             rows: Vec::with_capacity(FINAL_CHUNK.max(m)),
+            final_chunk: vec![0.0; FINAL_CHUNK * cfg.feat_dim],
             keep: false,
             grasps: vec![Grasp::default(); m],
             len: 0,
@@ -300,10 +304,10 @@ impl Engine {
                     let n = FINAL_CHUNK.min(nvox - v0);
                     self.rows.clear();
                     self.rows.extend(v0 as u32..(v0 + n) as u32);
-                    self.backbone
-                        .final_rows_to_scratch(&mut self.bws, &self.rows);
+                    let out = &mut self.final_chunk[..n * self.cfg.feat_dim];
+                    self.backbone.final_rows(&mut self.bws, &self.rows, out);
                     self.heads
-                        .graspable_at(&mut self.hws, self.bws.final_scratch(), n, v0)
+                        .graspable_at(&mut self.hws, out, n, v0)
                         .map_err(|e| DetectError::Internal(e.to_string()))?;
                 }
             }
