@@ -405,10 +405,8 @@ impl Engine {
         }
         if n >= want {
             self.sampler.shuffle(n, want, &mut rng);
-            let crop = &self.crop;
             let picks = &self.sampler.lo[..want];
-            self.points
-                .extend(picks.iter().map(|&c| cloud[crop.nth(c as usize)]));
+            self.crop.gather(cloud, picks, &mut self.points);
         } else {
             self.points.extend(self.crop.iter().map(|i| cloud[i]));
             for _ in n..want {

@@ -333,6 +333,33 @@ impl CropMask {
         (w * 64 + select(self.bits[w], r) as usize) * self.stride
     }
 
+    /// Appends `cloud[nth(c)]` for every `c` of `picks` to `out`, prefetching the points a few
+    /// picks ahead (the picks are random, so each is a cache miss on a large cloud).
+    pub fn gather(&self, cloud: &[[f32; 3]], picks: &[u32], out: &mut Vec<[f32; 3]>) {
+        const AHEAD: usize = 16;
+        let fetch = |c: u32| {
+            let i = self.nth(c as usize);
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: a prefetch of a valid address has no effect on memory (SSE is baseline).
+            unsafe {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                _mm_prefetch::<_MM_HINT_T0>(cloud[i].as_ptr() as *const i8);
+            }
+            i
+        };
+        let mut ring = [0usize; AHEAD];
+        for (r, &c) in ring.iter_mut().zip(picks) {
+            *r = fetch(c);
+        }
+        for s in 0..picks.len() {
+            let i = ring[s % AHEAD];
+            if let Some(&c) = picks.get(s + AHEAD) {
+                ring[s % AHEAD] = fetch(c);
+            }
+            out.push(cloud[i]);
+        }
+    }
+
     /// Cloud indices of the kept points, in order.
     pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
         self.bits.iter().enumerate().flat_map(move |(w, &bits)| {
@@ -1454,6 +1481,12 @@ mod tests {
         for c in (0..want.len()).step_by(97) {
             assert_eq!(m.nth(c), want[c]);
         }
+        let picks: Vec<u32> = (0..want.len() as u32).rev().step_by(13).collect();
+        let mut got = Vec::new();
+        m.gather(&cloud, &picks, &mut got);
+        assert!(got
+            .iter()
+            .eq(picks.iter().map(|&c| &cloud[want[c as usize]])));
         cloud[n - 5][1] = f32::NAN;
         assert_eq!(m.build(&cloud, 1, None), Err(n - 5));
         cloud[n / 2 - 1][0] = f32::INFINITY;
