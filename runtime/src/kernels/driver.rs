@@ -180,16 +180,17 @@ pub(crate) fn chunks(k: usize, max: usize, align: usize) -> (usize, usize) {
     (n, k.div_ceil(n).div_ceil(align) * align)
 }
 
+/// The input and output row pointers of the block of `mr` rows at `i0`, into the first `mr`
+/// entries of `xs` and `ys` (arrays the GEMM keeps for all its blocks: returned by value, the
+/// two 32-entry arrays cost a `memcpy` per block).
 #[inline]
 fn row_ptrs(
     ops: &Operands,
-    i0: usize,
-    mr: usize,
-    cin: usize,
-    cout: usize,
-) -> ([*const f32; MAX_MR], [*mut f32; MAX_MR]) {
-    let mut xs = [std::ptr::null::<f32>(); MAX_MR];
-    let mut ys = [std::ptr::null_mut::<f32>(); MAX_MR];
+    (i0, mr): (usize, usize),
+    (cin, cout): (usize, usize),
+    xs: &mut [*const f32; MAX_MR],
+    ys: &mut [*mut f32; MAX_MR],
+) {
     for r in 0..mr {
         let i = i0 + r;
         let ri = ops.in_idx.map_or(i, |v| v[i] as usize);
@@ -200,7 +201,6 @@ fn row_ptrs(
             ys[r] = ops.y.add(ro * cout);
         }
     }
-    (xs, ys)
 }
 
 /// f32 GEMM over rows `rows` and weight panels `panels` of a packed `[cin, cout]` matrix.
@@ -218,14 +218,17 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
     panels: std::ops::Range<usize>,
 ) {
     let (nch, kcs) = chunks(cin, KC_F32, 1);
+    let mut xs = [std::ptr::null::<f32>(); MAX_MR];
+    let mut ys = [std::ptr::null_mut::<f32>(); MAX_MR];
+    let mut a = [std::ptr::null::<f32>(); MAX_MR];
+    let mut cs = [std::ptr::null_mut(); MAX_MR];
     let mut i0 = rows.start;
     while i0 < rows.end {
         let mr = K::MR.min(rows.end - i0);
-        let (xs, ys) = row_ptrs(ops, i0, mr, cin, cout);
+        row_ptrs(ops, (i0, mr), (cin, cout), &mut xs, &mut ys);
         for c in 0..nch {
             let k0 = c * kcs;
             let kc = kcs.min(cin - k0);
-            let mut a = [std::ptr::null::<f32>(); MAX_MR];
             for r in 0..mr {
                 a[r] = xs[r].add(k0);
             }
@@ -234,7 +237,6 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
                 let w = K::NR.min(cout - j0);
                 let stride = if w <= K::VW { K::VW } else { K::NR };
                 let b = packed.as_ptr().add(j0 * cin + k0 * stride);
-                let mut cs = [std::ptr::null_mut(); MAX_MR];
                 for r in 0..mr {
                     cs[r] = ys[r].add(j0);
                 }
@@ -266,13 +268,16 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
     let (nch, kcs) = chunks(cin, KC_I8, I8_CHUNK_ALIGN);
     let kgroups = packed_groups(cin, K::KPAD);
     K::begin();
+    let mut xs = [std::ptr::null::<f32>(); MAX_MR];
+    let mut ys = [std::ptr::null_mut::<f32>(); MAX_MR];
+    let mut cs = [std::ptr::null_mut(); MAX_MR];
+    let mut sa = [0f32; MAX_MR];
+    let mut inv = [0f32; MAX_MR];
+    let mut qrows = [std::ptr::null::<u8>(); MAX_MR];
     let mut i0 = rows.start;
     while i0 < rows.end {
         let mr = K::MR.min(rows.end - i0);
-        let (xs, ys) = row_ptrs(ops, i0, mr, cin, cout);
-        let mut sa = [0f32; MAX_MR];
-        let mut inv = [0f32; MAX_MR];
-        let mut qrows = [std::ptr::null::<u8>(); MAX_MR];
+        row_ptrs(ops, (i0, mr), (cin, cout), &mut xs, &mut ys);
         match ops.xq {
             Some(xq) => {
                 for r in 0..mr {
@@ -285,10 +290,11 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
             None => {
                 for r in 0..mr {
                     let m = K::absmax(xs[r], cin);
-                    if m > 0.0 && m.is_finite() {
-                        sa[r] = m / 127.0;
-                        inv[r] = 127.0 / m;
-                    }
+                    (sa[r], inv[r]) = if m > 0.0 && m.is_finite() {
+                        (m / 127.0, 127.0 / m)
+                    } else {
+                        (0.0, 0.0)
+                    };
                 }
             }
         }
@@ -310,7 +316,6 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
                 let w = K::NR.min(cout - j0);
                 let stride = if w <= K::VW { K::VW } else { K::NR };
                 let b = packed.as_ptr().add(j0 * kgroups * 4 + k0 * stride);
-                let mut cs = [std::ptr::null_mut(); MAX_MR];
                 for r in 0..mr {
                     cs[r] = ys[r].add(j0);
                 }
