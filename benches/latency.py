@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Side-by-side `runtime bench` rounds: every model x kernel path x thread count, in rotating
+order, then one Markdown table of the per-round p50/p99, peak RSS and allocations.
+
+    python3 benches/latency.py --runtime target/release/runtime --data ../shared/data/graspnet_example \
+        --model models/edge-init.int8.safetensors --model /tmp/paper-int8.safetensors \
+        --model /tmp/paper-f32.safetensors --kernels amx,avx512 --threads 1,2 --rounds 3 --frames 15
+
+f32 models run on the AVX-512 f32 kernel whatever the int8 path, so they are run once per
+thread count. Every run's JSON goes to --out (one line each) for later reading.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+INTRINSICS = "631.54864502,631.20751953,638.43517329,366.49904066"
+
+
+def bench(args, model, kernel, threads):
+    cmd = [args.runtime, "bench", "--model", model,
+           "--input", os.path.join(args.data, "depth.png"), "--intrinsics", INTRINSICS,
+           "--workspace-mask", os.path.join(args.data, "workspace_mask.png"),
+           "--frames", str(args.frames), "--warmup", "2", "--all-seeds",
+           "--threads", str(threads), "--json"]
+    env = dict(os.environ, ECONGRASP_KERNEL=kernel)
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads(out)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runtime", required=True)
+    p.add_argument("--data", required=True, help="the GraspNet example frame folder")
+    p.add_argument("--model", action="append", required=True)
+    p.add_argument("--kernels", default="amx,avx512")
+    p.add_argument("--threads", default="1,2")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--frames", type=int, default=15)
+    p.add_argument("--out", default="latency.jsonl")
+    args = p.parse_args()
+    configs = []
+    for m in args.model:
+        kernels = args.kernels.split(",")
+        if "f32" in os.path.basename(m):
+            kernels = kernels[:1]
+        for k in kernels:
+            for t in args.threads.split(","):
+                configs.append((m, k, int(t)))
+    runs = {c: [] for c in configs}
+    with open(args.out, "w") as f:
+        for r in range(args.rounds):
+            for c in configs[r % len(configs):] + configs[:r % len(configs)]:
+                d = bench(args, *c)
+                d["round"] = r
+                runs[c].append(d)
+                f.write(json.dumps(d) + "\n")
+                print(f"round {r + 1}: {os.path.basename(c[0])} {d['kernel_path']} {c[2]}t "
+                      f"p50 {d['total_ms']['p50']:.1f} ms (load {d['loadavg'][0]:.2f})", file=sys.stderr)
+    print("| model | kernels | threads | p50 ms, per round | p99 ms, per round | p99/p50, max | "
+          "peak RSS MB | limit MB | allocations/frame | load (1 min) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (m, _, t), ds in runs.items():
+        print("| %s | %s | %d | %s | %s | %.2f | %.1f | %.1f | %d | %s |" % (
+            os.path.basename(m), ds[0]["kernel_path"], t,
+            " / ".join("%.1f" % d["total_ms"]["p50"] for d in ds),
+            " / ".join("%.1f" % d["total_ms"]["p99"] for d in ds),
+            max(d["p99_over_p50"] for d in ds),
+            max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
+            max(d["allocations_per_frame"] for d in ds),
+            " ".join("%.2f" % d["loadavg"][0] for d in ds)))
+
+
+if __name__ == "__main__":
+    main()
