@@ -25,6 +25,7 @@ use std::time::Duration;
 use crate::engine::stage_clock;
 
 use crate::cylinder::Cylinder;
+use crate::kernels::pool::SharedMut;
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
 use crate::nn::{layer_norm, Dense};
@@ -126,7 +127,7 @@ impl Attention {
         self.o.forward(s.ctx, rows, y, false);
         // Residual and LayerNorm, row ranges over the pool.
         let (x, y) = (&x[..rows * d], &mut y[..rows * d]);
-        let yp = SyncMut(y.as_mut_ptr());
+        let yp = SharedMut(y.as_mut_ptr());
         for_row_ranges(rows, d, &|r0, r1| {
             // SAFETY: each range's rows of `y` are written by its call alone; `y` outlives it.
             let ys = unsafe { yp.slice(r0 * d, (r1 - r0) * d) };
@@ -151,10 +152,9 @@ fn attend_parallel(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &
     if len > ATTEND_MAX_LEN || tasks < 2 {
         return attend(qkv, d, len, scores, ctx);
     }
-    struct Out(*mut f32);
-    // SAFETY: tasks write disjoint ranges through it (below).
-    unsafe impl Sync for Out {}
-    let out = Out(ctx.as_mut_ptr());
+
+    // Tasks write disjoint sequences of `ctx` through it (below).
+    let out = SharedMut(ctx.as_mut_ptr());
     crate::kernels::with_global_pool(|pool| {
         let Some(pool) = pool else {
             return attend(qkv, d, len, scores, ctx);
@@ -166,7 +166,7 @@ fn attend_parallel(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &
             let mut sc = [0f32; ATTEND_MAX_LEN];
             // SAFETY: task `t` alone writes sequences g0..g1 of `ctx`, which outlives `run`.
             let c = unsafe {
-                std::slice::from_raw_parts_mut(out.0.add(g0 * len * d), (g1 - g0) * len * d)
+                std::slice::from_raw_parts_mut(out.get().add(g0 * len * d), (g1 - g0) * len * d)
             };
             let q = &qkv[g0 * len * 3 * d..g1 * len * 3 * d];
             attend(q, d, len, &mut sc[..len], c);
@@ -405,10 +405,10 @@ impl Heads {
         self.view_conv2
             .forward(&ws.features, m, &mut ws.view_score, false);
         assert!(ws.view.len() >= m && ws.view_rot.len() >= m && ws.features.len() >= m * f);
-        let (score, view) = (&ws.view_score[..m * nv], SyncMut(ws.view.as_mut_ptr()));
+        let (score, view) = (&ws.view_score[..m * nv], SharedMut(ws.view.as_mut_ptr()));
         let (rot, feat) = (
-            SyncMut(ws.view_rot.as_mut_ptr()),
-            SyncMut(ws.features.as_mut_ptr()),
+            SharedMut(ws.view_rot.as_mut_ptr()),
+            SharedMut(ws.features.as_mut_ptr()),
         );
         for_row_ranges(m, nv + f, &|i0, i1| {
             // SAFETY: seeds i0..i1 of each buffer (all hold `m` seeds, checked above) are
@@ -512,7 +512,7 @@ impl Heads {
         if tasks < 2 {
             return part(0, m, idx, local);
         }
-        let (pi, pl) = (SyncMut(idx.as_mut_ptr()), SyncMut(local.as_mut_ptr()));
+        let (pi, pl) = (SharedMut(idx.as_mut_ptr()), SharedMut(local.as_mut_ptr()));
         crate::kernels::with_global_pool(|pool| {
             let Some(pool) = pool else {
                 return part(0, m, idx, local);
@@ -566,14 +566,14 @@ impl Heads {
             "heads workspace too small for its chunks"
         );
         let bufs = ChunkBufs {
-            hidden: SyncMut(ws.hidden.as_mut_ptr()),
-            grouped: SyncMut(ws.grouped.as_mut_ptr()),
-            attn16: SyncMut(ws.attn16.as_mut_ptr()),
-            qkv: SyncMut(ws.qkv.as_mut_ptr()),
-            ctx: SyncMut(ws.ctx.as_mut_ptr()),
-            pool: SyncMut(ws.pool.as_mut_ptr()),
-            scores: SyncMut(ws.scores.as_mut_ptr()),
-            vp: SyncMut(ws.vp_features.as_mut_ptr()),
+            hidden: SharedMut(ws.hidden.as_mut_ptr()),
+            grouped: SharedMut(ws.grouped.as_mut_ptr()),
+            attn16: SharedMut(ws.attn16.as_mut_ptr()),
+            qkv: SharedMut(ws.qkv.as_mut_ptr()),
+            ctx: SharedMut(ws.ctx.as_mut_ptr()),
+            pool: SharedMut(ws.pool.as_mut_ptr()),
+            scores: SharedMut(ws.scores.as_mut_ptr()),
+            vp: SharedMut(ws.vp_features.as_mut_ptr()),
         };
         let (keep_all, cidx, local, fproj) = (
             ws.keep_all,
@@ -721,32 +721,16 @@ fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) 
 /// Seeds per task of the parallel cylinder query.
 const CYLINDER_TASK_SEEDS: usize = 32;
 
-/// A buffer pointer shared by the tasks of one dispatch (each writes its own range).
-struct SyncMut<T>(*mut T);
-// SAFETY: the tasks write disjoint ranges through it (see each use).
-unsafe impl<T> Sync for SyncMut<T> {}
-impl<T> SyncMut<T> {
-    fn get(&self) -> *mut T {
-        self.0
-    }
-    /// # Safety
-    /// `at..at + len` in bounds of the buffer, written by no one else while the slice lives.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn slice<'a>(&self, at: usize, len: usize) -> &'a mut [T] {
-        std::slice::from_raw_parts_mut(self.0.add(at), len)
-    }
-}
-
 /// The buffers of [`Heads::group_chunks`], shared by its tasks.
 struct ChunkBufs {
-    hidden: SyncMut<f32>,
-    grouped: SyncMut<f32>,
-    attn16: SyncMut<f32>,
-    qkv: SyncMut<f32>,
-    ctx: SyncMut<f32>,
-    pool: SyncMut<f32>,
-    scores: SyncMut<f32>,
-    vp: SyncMut<f32>,
+    hidden: SharedMut<f32>,
+    grouped: SharedMut<f32>,
+    attn16: SharedMut<f32>,
+    qkv: SharedMut<f32>,
+    ctx: SharedMut<f32>,
+    pool: SharedMut<f32>,
+    scores: SharedMut<f32>,
+    vp: SharedMut<f32>,
 }
 
 /// One chunk's part of [`ChunkBufs`].

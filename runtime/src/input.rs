@@ -8,6 +8,8 @@
 
 use std::path::Path;
 
+use crate::kernels::pool::SharedMut;
+
 /// Why an input file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
@@ -412,20 +414,6 @@ fn mark(
 /// Clouds from which the marking splits in two halves over the pool.
 const PARALLEL_POINTS: usize = 1 << 16;
 
-/// The bit words the two marking tasks share (each writes its own words).
-#[derive(Clone, Copy)]
-struct Words(*mut u64);
-// SAFETY: only used for disjoint writes by the tasks of one `ThreadPool::run`.
-unsafe impl Sync for Words {}
-unsafe impl Send for Words {}
-
-impl Words {
-    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut u64 {
-        self.0
-    }
-}
-
 /// [`mark`] with stride 1 on the widest vectors the CPU has; a large cloud in two halves
 /// (split on a word boundary) on the pool. `Err` is the first non-finite index either way.
 fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), usize> {
@@ -446,7 +434,7 @@ fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), 
     let split = n / 2 / 64 * 64;
     let (lo, hi) = bits.split_at_mut(split / 64);
     let bad = std::sync::atomic::AtomicUsize::new(usize::MAX);
-    let (wl, wh) = (Words(lo.as_mut_ptr()), Words(hi.as_mut_ptr()));
+    let (wl, wh) = (SharedMut(lo.as_mut_ptr()), SharedMut(hi.as_mut_ptr()));
     let (nl, nh) = (lo.len(), hi.len());
     let task = |t: usize| {
         let (at, w, len) = if t == 0 { (0, wl, nl) } else { (split, wh, nh) };
@@ -457,17 +445,7 @@ fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), 
             bad.fetch_min(at + i, std::sync::atomic::Ordering::Relaxed);
         }
     };
-    let ran = crate::kernels::with_global_pool(|pool| match pool {
-        Some(pool) => {
-            pool.run(2, &task);
-            true
-        }
-        None => false,
-    });
-    if !ran {
-        task(0);
-        task(1);
-    }
+    crate::kernels::run_tasks(2, &task);
     match bad.into_inner() {
         usize::MAX => Ok(()),
         i => Err(i),
@@ -1387,6 +1365,14 @@ mod tests {
     /// reports the first non-finite point, on every path (AVX-512 or not, strided or not).
     #[test]
     fn crop_mask_matches_the_plain_filter() {
+        const NO_BOX: [f32; 6] = [
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+        ];
         let u = crate::golden::uniform(5, 3 * 5000);
         let mut cloud: Vec<[f32; 3]> = u
             .chunks_exact(3)
@@ -1403,19 +1389,7 @@ mod tests {
             for (stride, box_) in [(1, None), (1, Some(ws)), (3, Some(ws)), (2, None)] {
                 let want: Vec<usize> = (0..n)
                     .step_by(stride)
-                    .filter(|&i| {
-                        keep(
-                            &cloud[i],
-                            &box_.unwrap_or([
-                                f32::NEG_INFINITY,
-                                f32::INFINITY,
-                                f32::NEG_INFINITY,
-                                f32::INFINITY,
-                                f32::NEG_INFINITY,
-                                f32::INFINITY,
-                            ]),
-                        )
-                    })
+                    .filter(|&i| keep(&cloud[i], &box_.unwrap_or(NO_BOX)))
                     .collect();
                 assert_eq!(
                     m.build(cloud, stride, box_),
@@ -1425,14 +1399,7 @@ mod tests {
                 assert_eq!(m.iter().collect::<Vec<_>>(), want);
                 if stride == 1 {
                     // The portable marking gives the same bits as the one `build` chose.
-                    let b = box_.unwrap_or([
-                        f32::NEG_INFINITY,
-                        f32::INFINITY,
-                        f32::NEG_INFINITY,
-                        f32::INFINITY,
-                        f32::NEG_INFINITY,
-                        f32::INFINITY,
-                    ]);
+                    let b = box_.unwrap_or(NO_BOX);
                     let mut bits = vec![0u64; n.div_ceil(64)];
                     mark(cloud, 1, n, &b, &mut bits).unwrap();
                     assert_eq!(bits, m.bits);

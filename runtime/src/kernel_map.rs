@@ -18,6 +18,7 @@
 //! apart), by a merge join of the sorted keys with the keys shifted by the offset. Both are exact
 //! and give identical maps. Every buffer is sized at construction; building allocates nothing.
 
+use crate::kernels::pool::SharedMut;
 use crate::voxel::{in_range, pack, pack_offset, unpack, VoxelError};
 
 /// Cells of the dense lookup grid (32 MB, committed only where touched): a 1 × 1 × 0.6 m
@@ -148,8 +149,8 @@ impl KernelMap {
         // whole `half · n` would be written twice otherwise); only written pairs become part
         // of the vectors.
         assert!(self.inp.capacity() >= half * n && self.out.capacity() >= half * n);
-        let inp = Rows(self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32);
-        let out = Rows(self.out.spare_capacity_mut().as_mut_ptr() as *mut u32);
+        let inp = SharedMut(self.inp.spare_capacity_mut().as_mut_ptr() as *mut u32);
+        let out = SharedMut(self.out.spare_capacity_mut().as_mut_ptr() as *mut u32);
         let cells = &grid.cells[..];
         // Large sets split their voxels in two halves on the pool: the second half's hits of
         // offset w start mid-region (`w·n + split`), and packing puts them after the first's.
@@ -162,7 +163,7 @@ impl KernelMap {
             *b = w * n + split;
         }
         let [c0, c1] = &mut cur;
-        let (c0, c1) = (Rows(c0.as_mut_ptr()), Rows(c1.as_mut_ptr()));
+        let (c0, c1) = (SharedMut(c0.as_mut_ptr()), SharedMut(c1.as_mut_ptr()));
         let task = |t: usize| {
             let (rows, cur) = if t == 0 {
                 (0..split, c0)
@@ -176,15 +177,9 @@ impl KernelMap {
                 search(&grid.cell, rows, cells, off, cur, inp.get(), out.get());
             }
         };
-        let ran = parallel
-            && crate::kernels::with_global_pool(|pool| match pool {
-                Some(pool) => {
-                    pool.run(2, &task);
-                    true
-                }
-                None => false,
-            });
-        if !ran {
+        if parallel {
+            crate::kernels::run_tasks(2, &task);
+        } else {
             task(0);
             task(1);
         }
@@ -252,20 +247,6 @@ impl KernelMap {
 
 /// Lookups (voxels × searched offsets) from which a grid search splits over the pool.
 const PARALLEL_LOOKUPS: usize = 1 << 18;
-
-/// A raw pointer the two search tasks share (each writes its own disjoint part).
-#[derive(Clone, Copy)]
-struct Rows<T>(*mut T);
-// SAFETY: only used for disjoint writes by the tasks of one `ThreadPool::run`.
-unsafe impl<T> Sync for Rows<T> {}
-unsafe impl<T> Send for Rows<T> {}
-
-impl<T> Rows<T> {
-    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut T {
-        self.0
-    }
-}
 
 /// The voxel-major grid search of rows `rows`: for each voxel and searched offset, the
 /// neighbour's row is written at the offset's cursor, which advances only on a hit.

@@ -3,6 +3,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
+use crate::kernels::pool::SharedMut;
 use crate::kernels::{PackedMatrix, QuantBuf, Weights};
 
 /// A dense layer `y = x · W + b` over rows (points, seeds, tokens), `W` is `[cin, cout]`.
@@ -66,7 +67,7 @@ impl Dense {
             let tasks = (pool.threads() * 4).min(rows.div_ceil(ROW_ALIGN));
             let per = rows.div_ceil(tasks).div_ceil(ROW_ALIGN) * ROW_ALIGN;
             let tasks = rows.div_ceil(per);
-            let out = SyncPtr(y.as_mut_ptr());
+            let out = SharedMut(y.as_mut_ptr());
             pool.run(tasks, &|t| {
                 let (r0, r1) = (t * per, ((t + 1) * per).min(rows));
                 // SAFETY: task `t` alone writes rows r0..r1 of `y`, which outlives `run`.
@@ -83,16 +84,6 @@ impl Dense {
 const PAR_MIN_FLOPS: u64 = 1 << 22;
 /// Row ranges of a split layer start at multiples of this (the micro-kernels' row blocks).
 const ROW_ALIGN: usize = 48;
-
-/// The output pointer shared by the tasks of one dispatch (each writes its own rows).
-struct SyncPtr(*mut f32);
-// SAFETY: the tasks write disjoint rows through it.
-unsafe impl Sync for SyncPtr {}
-impl SyncPtr {
-    fn get(&self) -> *mut f32 {
-        self.0
-    }
-}
 
 impl Dense {
     /// [`forward`](Self::forward) with the int8 activations read from `xq` when it holds `x`'s

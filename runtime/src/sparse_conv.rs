@@ -5,7 +5,7 @@
 //! weights and bias; 1×1 convolutions are [`crate::nn::Dense`].
 
 use crate::kernel_map::KernelMap;
-use crate::kernels::pool::ThreadPool;
+use crate::kernels::pool::{SharedMut, ThreadPool};
 use crate::kernels::{PackedMatrix, QuantBuf, Weights};
 use crate::model_format::{FormatError, LayerKind, LayerSpec};
 
@@ -134,7 +134,7 @@ impl SparseConv {
             block = block.min(n_out.div_ceil(p.threads() * TASKS_PER_THREAD).max(1));
         }
         let tasks = n_out.div_ceil(block);
-        let out = SyncPtr(y.as_mut_ptr());
+        let out = SharedMut(y.as_mut_ptr());
         let task = |t: usize| {
             let (o0, o1) = (t * block, ((t + 1) * block).min(n_out));
             // SAFETY: task `t` alone writes rows o0..o1 of `y`, which outlives the dispatch.
@@ -268,16 +268,6 @@ fn with_pool<R>(flops: u64, f: impl FnOnce(Option<&ThreadPool>) -> R) -> R {
 /// Convolutions below this many flops run on the calling thread (a dispatch costs a few µs).
 const PAR_MIN_FLOPS: u64 = 1 << 22;
 
-/// The output pointer shared by the tasks of one dispatch (each writes its own rows).
-struct SyncPtr(*mut f32);
-// SAFETY: the tasks write disjoint rows through it.
-unsafe impl Sync for SyncPtr {}
-impl SyncPtr {
-    fn get(&self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// Checks a sparse layer's weight `[kvol, cin, cout]` (int8 scales `[cout]` shared by all
 /// offsets, or `[kvol, cout]`) and bias `[cout]`.
 fn check(spec: &LayerSpec, w: &Weights, bias: &[f32]) -> Result<(), FormatError> {
@@ -377,7 +367,7 @@ impl OnesInputConv {
                 return self.range(map, y, None, relu);
             };
             let tasks = pool.threads() * TASKS_PER_THREAD;
-            let out = SyncPtr(y.as_mut_ptr());
+            let out = SharedMut(y.as_mut_ptr());
             pool.run(tasks, &|t| {
                 let (o0, o1) = (t * n_out / tasks, (t + 1) * n_out / tasks);
                 // SAFETY: task `t` alone writes rows o0..o1 of `y`, which outlives `run`.

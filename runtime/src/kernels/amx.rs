@@ -16,6 +16,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
+use super::avx512::mask16;
 use super::driver::{I8Kernel, MAX_MR, STRIP_I8};
 use std::arch::asm;
 use std::arch::x86_64::*;
@@ -77,16 +78,6 @@ const CONFIG: TileConfig = TileConfig {
 /// One 16×16 i32 accumulator tile as stored by `tilestored`.
 #[repr(C, align(64))]
 struct CTile([[i32; 16]; 16]);
-
-/// Column mask of `cols` valid lanes (0..=16).
-#[inline(always)]
-fn mask16(cols: usize) -> __mmask16 {
-    if cols >= 16 {
-        0xFFFF
-    } else {
-        ((1u32 << cols) - 1) as __mmask16
-    }
-}
 
 /// The VNNI epilogue on a stored tile: `c[r][j] (+)= (d as f32) · (sa[r] · sw[j])` for rows
 /// `r0..r0 + rows` of the call and the 16 columns at `col` (first `cols` valid).

@@ -11,8 +11,9 @@ use std::arch::x86_64::*;
 pub(crate) struct Avx512F32;
 pub(crate) struct Avx512Vnni;
 
+/// Lane mask of the first `cols` (clamped to 16) lanes.
 #[inline(always)]
-fn mask16(cols: usize) -> __mmask16 {
+pub(crate) fn mask16(cols: usize) -> __mmask16 {
     if cols >= 16 {
         0xFFFF
     } else {

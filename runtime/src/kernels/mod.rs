@@ -289,6 +289,15 @@ pub(crate) fn with_global_pool<R>(f: impl FnOnce(Option<&ThreadPool>) -> R) -> R
     f(g.as_ref())
 }
 
+/// Runs `f(0)`, …, `f(tasks - 1)` on the global pool, or one after another on the calling thread
+/// when there is none (one thread configured, or the pool busy).
+pub(crate) fn run_tasks(tasks: usize, f: &(dyn Fn(usize) + Sync)) {
+    with_global_pool(|pool| match pool {
+        Some(pool) => pool.run(tasks, f),
+        None => (0..tasks).for_each(f),
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // Packed matrix
 

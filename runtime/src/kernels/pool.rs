@@ -222,6 +222,32 @@ impl Drop for ThreadPool {
     }
 }
 
+/// A buffer pointer shared by the tasks of one [`ThreadPool::run`], each of which writes its
+/// own part of the buffer (every use says which). A method reads it, so that a closure captures
+/// the whole `Sync` wrapper rather than the raw pointer inside.
+pub struct SharedMut<T>(pub *mut T);
+// SAFETY: only used for disjoint writes by the tasks of one dispatch (see each use).
+unsafe impl<T> Sync for SharedMut<T> {}
+unsafe impl<T> Send for SharedMut<T> {}
+impl<T> Clone for SharedMut<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SharedMut<T> {}
+
+impl<T> SharedMut<T> {
+    pub fn get(&self) -> *mut T {
+        self.0
+    }
+    /// # Safety
+    /// `at..at + len` in bounds of the buffer, written by no one else while the slice lives.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn slice<'a>(&self, at: usize, len: usize) -> &'a mut [T] {
+        std::slice::from_raw_parts_mut(self.0.add(at), len)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
