@@ -16,7 +16,7 @@
 // Register tiles are indexed on purpose: fixed-count loops the compiler fully unrolls.
 #![allow(clippy::needless_range_loop)]
 
-use super::avx512::mask16;
+use super::avx512::{mask16, store_dequantized};
 use super::driver::{I8Kernel, MAX_MR, STRIP_I8};
 use std::arch::asm;
 use std::arch::x86_64::*;
@@ -79,8 +79,9 @@ const CONFIG: TileConfig = TileConfig {
 #[repr(C, align(64))]
 struct CTile([[i32; 16]; 16]);
 
-/// The VNNI epilogue on a stored tile: `c[r][j] (+)= (d as f32) · (sa[r] · sw[j])` for rows
-/// `r0..r0 + rows` of the call and the 16 columns at `col` (first `cols` valid).
+/// The int8 epilogue ([`store_dequantized`]) on a stored tile: `c[r][j] (+)= (d as f32) ·
+/// (sa[r] · sw[j])` for rows `r0..r0 + rows` of the call and the 16 columns at `col` (first
+/// `cols` valid).
 #[inline]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -98,14 +99,8 @@ unsafe fn epilogue(
     let m = mask16(cols);
     let swv = _mm512_loadu_ps(sw.add(col));
     for r in 0..rows {
-        let cp = c[r0 + r].add(col);
-        let acc = _mm512_load_si512(t.0[r].as_ptr() as *const _);
-        let sc = _mm512_mul_ps(_mm512_set1_ps(sa[r0 + r]), swv);
-        let mut out = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), sc);
-        if accumulate {
-            out = _mm512_add_ps(_mm512_maskz_loadu_ps(m, cp), out);
-        }
-        _mm512_mask_storeu_ps(cp, m, out);
+        let d = _mm512_load_si512(t.0[r].as_ptr() as *const _);
+        store_dequantized(d, sa[r0 + r], swv, c[r0 + r].add(col), m, accumulate);
     }
 }
 

@@ -106,6 +106,27 @@ impl F32Kernel for Avx2F32 {
     }
 }
 
+/// The float epilogue of both AVX2 int8 kernels: `c (+)= (d as f32) · (sa · sw)` on the first
+/// `cols` lanes, the same operations as every other int8 path.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_dequantized(
+    d: __m256i,
+    sa: f32,
+    swv: __m256,
+    cp: *mut f32,
+    cols: usize,
+    accumulate: bool,
+) {
+    let sc = _mm256_mul_ps(_mm256_set1_ps(sa), swv);
+    store8(
+        cp,
+        cols,
+        _mm256_mul_ps(_mm256_cvtepi32_ps(d), sc),
+        accumulate,
+    );
+}
+
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -143,9 +164,14 @@ unsafe fn i8_tile<const MR: usize, const NV: usize>(
     for v in 0..NV {
         let swv = _mm256_loadu_ps(sw.add(8 * v));
         for r in 0..MR {
-            let sc = _mm256_mul_ps(_mm256_set1_ps(sa[r]), swv);
-            let out = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), sc);
-            store8(c[r].add(8 * v), nvalid - 8 * v, out, accumulate);
+            store_dequantized(
+                acc[r][v],
+                sa[r],
+                swv,
+                c[r].add(8 * v),
+                nvalid - 8 * v,
+                accumulate,
+            );
         }
     }
 }
@@ -224,10 +250,8 @@ unsafe fn vnni_tile<const MR: usize, const NV: usize>(
         let swv = _mm256_loadu_ps(sw.add(8 * v));
         let cv = _mm256_loadu_si256(corr.add(8 * v) as *const __m256i);
         for r in 0..MR {
-            let sc = _mm256_mul_ps(_mm256_set1_ps(sa[r]), swv);
             let d = _mm256_sub_epi32(acc[r][v], cv);
-            let out = _mm256_mul_ps(_mm256_cvtepi32_ps(d), sc);
-            store8(c[r].add(8 * v), nvalid - 8 * v, out, accumulate);
+            store_dequantized(d, sa[r], swv, c[r].add(8 * v), nvalid - 8 * v, accumulate);
         }
     }
 }

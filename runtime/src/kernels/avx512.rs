@@ -128,15 +128,31 @@ unsafe fn vnni_tile<const MR: usize, const NV: usize>(
             _mm512_loadu_si512(corr.add(16 * v) as *const _)
         };
         for r in 0..MR {
-            let cp = c[r].add(16 * v);
-            let sc = _mm512_mul_ps(_mm512_set1_ps(sa[r]), swv);
-            let mut out = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_sub_epi32(acc[r][v], cv)), sc);
-            if accumulate {
-                out = _mm512_add_ps(_mm512_maskz_loadu_ps(m, cp), out);
-            }
-            _mm512_mask_storeu_ps(cp, m, out);
+            let d = _mm512_sub_epi32(acc[r][v], cv);
+            store_dequantized(d, sa[r], swv, c[r].add(16 * v), m, accumulate);
         }
     }
+}
+
+/// The float epilogue of every AVX-512 int8 kernel (VNNI and AMX): `c (+)= (d as f32) · (sa ·
+/// sw)` on the lanes of `m`, the same operations in the same order as every other int8 path,
+/// hence the same bits.
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn store_dequantized(
+    d: __m512i,
+    sa: f32,
+    swv: __m512,
+    cp: *mut f32,
+    m: __mmask16,
+    accumulate: bool,
+) {
+    let sc = _mm512_mul_ps(_mm512_set1_ps(sa), swv);
+    let mut out = _mm512_mul_ps(_mm512_cvtepi32_ps(d), sc);
+    if accumulate {
+        out = _mm512_add_ps(_mm512_maskz_loadu_ps(m, cp), out);
+    }
+    _mm512_mask_storeu_ps(cp, m, out);
 }
 
 impl I8Kernel for Avx512Vnni {
