@@ -284,8 +284,7 @@ impl CropMask {
         self.stride = stride;
         self.bits.clear();
         self.bits.resize(words, 0);
-        let inf = f32::INFINITY;
-        let b = workspace.unwrap_or([-inf, inf, -inf, inf, -inf, inf]);
+        let b = workspace.unwrap_or(NO_WORKSPACE);
         if stride == 1 {
             mark_split(&cloud[..n], &b, &mut self.bits)?;
             if let Some(i) = cloud[n..].iter().position(|p| !finite(p)) {
@@ -410,6 +409,16 @@ fn mark(
     }
     Ok(())
 }
+
+/// The workspace box `[x0, x1, y0, y1, z0, z1]` that keeps every finite point.
+const NO_WORKSPACE: [f32; 6] = [
+    f32::NEG_INFINITY,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    f32::INFINITY,
+    f32::NEG_INFINITY,
+    f32::INFINITY,
+];
 
 /// Clouds from which the marking splits in two halves over the pool.
 const PARALLEL_POINTS: usize = 1 << 16;
@@ -1365,14 +1374,6 @@ mod tests {
     /// reports the first non-finite point, on every path (AVX-512 or not, strided or not).
     #[test]
     fn crop_mask_matches_the_plain_filter() {
-        const NO_BOX: [f32; 6] = [
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-        ];
         let u = crate::golden::uniform(5, 3 * 5000);
         let mut cloud: Vec<[f32; 3]> = u
             .chunks_exact(3)
@@ -1389,7 +1390,7 @@ mod tests {
             for (stride, box_) in [(1, None), (1, Some(ws)), (3, Some(ws)), (2, None)] {
                 let want: Vec<usize> = (0..n)
                     .step_by(stride)
-                    .filter(|&i| keep(&cloud[i], &box_.unwrap_or(NO_BOX)))
+                    .filter(|&i| keep(&cloud[i], &box_.unwrap_or(NO_WORKSPACE)))
                     .collect();
                 assert_eq!(
                     m.build(cloud, stride, box_),
@@ -1399,7 +1400,7 @@ mod tests {
                 assert_eq!(m.iter().collect::<Vec<_>>(), want);
                 if stride == 1 {
                     // The portable marking gives the same bits as the one `build` chose.
-                    let b = box_.unwrap_or(NO_BOX);
+                    let b = box_.unwrap_or(NO_WORKSPACE);
                     let mut bits = vec![0u64; n.div_ceil(64)];
                     mark(cloud, 1, n, &b, &mut bits).unwrap();
                     assert_eq!(bits, m.bits);
@@ -1416,15 +1417,10 @@ mod tests {
         assert_eq!(m.build(&bad, 7, Some(ws)), Err(4000));
         bad[3][1] = f32::NEG_INFINITY;
         assert_eq!(m.build(&bad, 1, None), Err(3));
-        let all = [
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::INFINITY,
-        ];
-        assert_eq!(mark(&bad, 1, bad.len(), &all, &mut vec![0; 100]), Err(3));
+        assert_eq!(
+            mark(&bad, 1, bad.len(), &NO_WORKSPACE, &mut vec![0; 100]),
+            Err(3)
+        );
         assert!(cloud.iter().any(|p| !keep(p, &ws)) && cloud.iter().any(|p| keep(p, &ws)));
     }
 
