@@ -261,8 +261,11 @@ pub fn run(a: Args) -> Result<()> {
 
     let mut one = |engine: &mut Engine, record: Option<&mut Vec<Vec<f64>>>| -> Result<()> {
         let t0 = Instant::now();
+        // The conversion on the stages' clock (thread CPU time under ECONGRASP_BENCH_CLOCK=cpu),
+        // the total always on the wall clock.
+        let c0 = econgrasp_runtime::engine::stage_clock();
         let pts = frame.points();
-        let t_conv = t0.elapsed();
+        let t_conv = econgrasp_runtime::engine::stage_clock() - c0;
         engine.detect(pts)?;
         let total = t0.elapsed();
         let Some(rec) = record else { return Ok(()) };
