@@ -486,6 +486,24 @@ impl PackedMatrix {
         y: &mut [f32],
         accumulate: bool,
     ) {
+        self.dense_with(pool, x, None, rows, y, accumulate)
+    }
+
+    /// The dense product behind [`matmul_with`](Self::matmul_with) and
+    /// [`matmul_quantized_with`](Self::matmul_quantized_with): `xq`, when given, holds `x`'s
+    /// rows quantised for this matrix (and how many).
+    fn dense_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        xq: Option<(QuantRows, usize)>,
+        rows: usize,
+        y: &mut [f32],
+        accumulate: bool,
+    ) {
+        if let Some((_, held)) = xq {
+            assert!(rows <= held, "xq holds fewer rows than the product reads");
+        }
         assert!(
             x.len() >= rows * self.cin,
             "x holds fewer than rows*cin values"
@@ -500,7 +518,7 @@ impl PackedMatrix {
             y: y.as_mut_ptr(),
             out_idx: None,
             accumulate,
-            xq: None,
+            xq: xq.map(|q| q.0),
         };
         self.run(pool, &ops, rows, true);
     }
@@ -554,12 +572,33 @@ impl PackedMatrix {
         out_idx: &[u32],
         y: &mut [f32],
     ) {
+        self.scatter_with(pool, x, None, in_idx, out_idx, y)
+    }
+
+    /// The scatter-add behind [`gather_matmul_scatter_add_with`](Self::gather_matmul_scatter_add_with)
+    /// and its prequantised variant: `xq`, when given, holds `x`'s rows quantised for this
+    /// matrix (and how many). The gather index is scanned once for both bounds.
+    fn scatter_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        xq: Option<(QuantRows, usize)>,
+        in_idx: &[u32],
+        out_idx: &[u32],
+        y: &mut [f32],
+    ) {
         assert_eq!(
             in_idx.len(),
             out_idx.len(),
             "in_idx and out_idx differ in length"
         );
-        check_idx(in_idx, x.len(), self.cin, "in_idx");
+        let max_in = check_idx(in_idx, x.len(), self.cin, "in_idx");
+        if let (Some((_, held)), Some(m)) = (xq, max_in) {
+            assert!(
+                (m as usize) < held,
+                "in_idx (quantised rows) holds row {m} but the buffer has {held} rows"
+            );
+        }
         check_idx(out_idx, y.len(), self.cout, "out_idx");
         let ops = Operands {
             x: x.as_ptr(),
@@ -567,7 +606,7 @@ impl PackedMatrix {
             y: y.as_mut_ptr(),
             out_idx: Some(out_idx),
             accumulate: true,
-            xq: None,
+            xq: xq.map(|q| q.0),
         };
         self.run(pool, &ops, in_idx.len(), split_by_rows(pool, out_idx));
     }
@@ -713,13 +752,17 @@ impl QuantBuf {
         self.rows = 0;
     }
 
-    fn rows_for(&self, m: &PackedMatrix) -> Option<QuantRows> {
+    /// The quantised rows, and how many, when they were made for `m`'s kernel and `cin`.
+    fn held_for(&self, m: &PackedMatrix) -> Option<(QuantRows, usize)> {
         match &m.data {
-            Packed::I8(k, _) if self.kernel == Some(*k) && self.cin == m.cin => Some(QuantRows {
-                q: self.q.as_ptr(),
-                sa: self.sa.as_ptr(),
-                stride: m.cin.div_ceil(4) * 4,
-            }),
+            Packed::I8(k, _) if self.kernel == Some(*k) && self.cin == m.cin => {
+                let q = QuantRows {
+                    q: self.q.as_ptr(),
+                    sa: self.sa.as_ptr(),
+                    stride: m.cin.div_ceil(4) * 4,
+                };
+                Some((q, self.rows))
+            }
             _ => None,
         }
     }
@@ -824,30 +867,7 @@ impl PackedMatrix {
         y: &mut [f32],
         accumulate: bool,
     ) {
-        let q = xq.rows_for(self);
-        if q.is_some() {
-            assert!(
-                rows <= xq.rows,
-                "xq holds fewer rows than the product reads"
-            );
-        }
-        assert!(
-            x.len() >= rows * self.cin,
-            "x holds fewer than rows*cin values"
-        );
-        assert!(
-            y.len() >= rows * self.cout,
-            "y holds fewer than rows*cout values"
-        );
-        let ops = Operands {
-            x: x.as_ptr(),
-            in_idx: None,
-            y: y.as_mut_ptr(),
-            out_idx: None,
-            accumulate,
-            xq: q,
-        };
-        self.run(pool, &ops, rows, true)
+        self.dense_with(pool, x, xq.held_for(self), rows, y, accumulate)
     }
 
     /// [`gather_matmul_scatter_add`](Self::gather_matmul_scatter_add) reading the int8
@@ -877,31 +897,7 @@ impl PackedMatrix {
         out_idx: &[u32],
         y: &mut [f32],
     ) {
-        assert_eq!(
-            in_idx.len(),
-            out_idx.len(),
-            "in_idx and out_idx differ in length"
-        );
-        check_idx(in_idx, x.len(), self.cin, "in_idx");
-        check_idx(out_idx, y.len(), self.cout, "out_idx");
-        let q = xq.rows_for(self);
-        if q.is_some() {
-            check_idx(
-                in_idx,
-                xq.rows * self.cin,
-                self.cin,
-                "in_idx (quantised rows)",
-            );
-        }
-        let ops = Operands {
-            x: x.as_ptr(),
-            in_idx: Some(in_idx),
-            y: y.as_mut_ptr(),
-            out_idx: Some(out_idx),
-            accumulate: true,
-            xq: q,
-        };
-        self.run(pool, &ops, in_idx.len(), split_by_rows(pool, out_idx))
+        self.scatter_with(pool, x, xq.held_for(self), in_idx, out_idx, y)
     }
 }
 
@@ -913,14 +909,17 @@ fn split_by_rows(pool: Option<&ThreadPool>, out_idx: &[u32]) -> bool {
 
 /// Panics with a clear message when an index would read or write outside its buffer (the
 /// kernels use raw pointers, so this check is what keeps them sound).
-fn check_idx(idx: &[u32], len: usize, width: usize, what: &str) {
+/// Returns the largest index (`None` for an empty list).
+fn check_idx(idx: &[u32], len: usize, width: usize, what: &str) -> Option<u32> {
     let rows = len.checked_div(width).unwrap_or(usize::MAX);
-    if let Some(&m) = idx.iter().max() {
+    let m = idx.iter().max().copied();
+    if let Some(m) = m {
         assert!(
             (m as usize) < rows,
             "{what} holds row {m} but the buffer has {rows} rows"
         );
     }
+    m
 }
 
 #[cfg(test)]
