@@ -150,8 +150,8 @@ pub fn head_flops(cfg: &ArchConfig, m: usize) -> Vec<(&'static str, u64)> {
         cfg.token_dim as u64,
     );
     let rows = m * ns;
-    // q, k, v, o projections plus q·kᵀ and A·v within each sequence.
-    let attn = |seqs: u64, len: u64, d: u64| 4 * seqs * len * d * d + 2 * seqs * len * len * d;
+    // The two folded products (`heads::Attention`) plus the scores and A·v within each sequence.
+    let attn = |seqs: u64, len: u64, d: u64| 2 * seqs * len * d * d + 2 * seqs * len * len * d;
     let out_classes =
         (cfg.angle_classes() + cfg.depth_classes() + 1 + cfg.num_score_classes) as u64;
     let macs = [

@@ -61,22 +61,30 @@ pub const STAGES: [&str; 8] = [
 ];
 
 /// Single-head self-attention block (`AttentionModule`, eval mode):
-/// `y = LayerNorm(x + o(softmax(q kᵀ / √d) v))` with `q, k, v = Linear(x)`; no FFN. The three
-/// input projections run as one `[d, 3d]` layer (one pass over `x`, one quantisation for int8).
+/// `y = LayerNorm(x + o(softmax(q kᵀ / √d) v))` with `q, k, v = Linear(x)`; no FFN.
+///
+/// Folded at load into two `[d, d]` products instead of four (the same function; the
+/// arithmetic order differs, as from any other summation order):
+/// - `q_i·k_j = x_i Wq Wkᵀ x_jᵀ + bq Wkᵀ x_jᵀ + (terms constant in j)`, and the softmax over `j`
+///   ignores what is constant in `j`, so the score is `s_i · x_j` with `s_i = x_i Wqk + bqk`,
+///   `Wqk = Wq Wkᵀ/√d`, `bqk = bq Wkᵀ/√d`;
+/// - the softmax weights sum to 1, so `o(Σ_j p_ij v_j) = Σ_j p_ij (x_j Wv Wo) + (bv Wo + bo)`.
+///
+/// Both products run as one `[d, 2d]` layer (one pass over `x`, one quantisation for int8).
 #[derive(Debug, Clone)]
 pub struct Attention {
-    /// `q | k | v` side by side: output row `[q(d), k(d), v(d)]`.
-    pub qkv: Dense,
-    pub o: Dense,
+    /// `Wqk | Wvo` side by side, bias `bqk | 0`: output row `[s(d), vo(d)]`.
+    pub proj: Dense,
+    /// `bv Wo + bo`, added to every context row.
+    pub ctx_bias: Vec<f32>,
     pub gamma: Vec<f32>,
     pub beta: Vec<f32>,
 }
 
-/// Caller-owned buffers of one [`Attention::forward`]: `qkv` at least `rows × 3d`, `ctx`
-/// `rows × d`, and `len` scores.
+/// Caller-owned buffers of one [`Attention::forward`]: `proj` at least `rows × 2d`, and `len`
+/// scores.
 pub struct AttnScratch<'a> {
-    pub qkv: &'a mut [f32],
-    pub ctx: &'a mut [f32],
+    pub proj: &'a mut [f32],
     pub scores: &'a mut [f32],
 }
 
@@ -86,29 +94,62 @@ impl Attention {
         src: &mut dyn WeightSource,
         prefix: &str,
     ) -> Result<Self, FormatError> {
-        let mut parts = Vec::new();
-        let mut bias = Vec::new();
+        // q, k, v, o as f32 `[d, d]` (all four are `[d, d]` in every preset's layer list).
+        let mut w = Vec::new();
+        let mut b = Vec::new();
         let mut d = 0;
-        for i in 0..3 {
+        let mut int8 = false;
+        for i in 0..4 {
             let spec = layer_spec(cfg, &format!("{prefix}.msa.linears.{i}"));
-            let (w, b) = load_checked(src, &spec)?;
+            let (wi, bi) = load_checked(src, &spec)?;
             d = spec.cin;
-            parts.push((w, spec.cout));
-            bias.extend(b);
+            int8 |= matches!(wi, Weights::I8 { .. });
+            w.push(dequantized(&wi, spec.cout));
+            b.push(bi);
         }
-        let o = load_dense(cfg, src, &format!("{prefix}.msa.linears.3"))?;
         let (gamma, beta) = load_layer_norm(cfg, src, &format!("{prefix}.norm1"))?;
-        let cout = parts.iter().map(|p| p.1).sum();
+        let (wq, wk, wv, wo) = (&w[0], &w[1], &w[2], &w[3]);
+        let inv = 1.0 / (d as f64).sqrt();
+        // `[d, 2d]` rows: `Wqk[i] | Wvo[i]`, the products summed in f64.
+        let mut proj = vec![0f32; d * 2 * d];
+        for i in 0..d {
+            let row = &mut proj[i * 2 * d..(i + 1) * 2 * d];
+            for j in 0..d {
+                let qk: f64 = (0..d)
+                    .map(|c| wq[i * d + c] as f64 * wk[j * d + c] as f64)
+                    .sum();
+                let vo: f64 = (0..d)
+                    .map(|c| wv[i * d + c] as f64 * wo[c * d + j] as f64)
+                    .sum();
+                row[j] = (qk * inv) as f32;
+                row[d + j] = vo as f32;
+            }
+        }
+        let mut bias = vec![0f32; 2 * d];
+        let mut ctx_bias = vec![0f32; d];
+        for j in 0..d {
+            let qk: f64 = (0..d).map(|c| b[0][c] as f64 * wk[j * d + c] as f64).sum();
+            let vo: f64 = (0..d).map(|c| b[2][c] as f64 * wo[c * d + j] as f64).sum();
+            bias[j] = (qk * inv) as f32;
+            ctx_bias[j] = (vo + b[3][j] as f64) as f32;
+        }
+        // An int8 file gets an int8 product, quantised per output column like the exporter's.
+        let proj = if int8 {
+            let (q, scale) = crate::model_format::quantize_per_channel(&proj, 2 * d);
+            Weights::I8 { q, scale }
+        } else {
+            Weights::F32(proj)
+        };
         Ok(Attention {
-            qkv: Dense::new(d, cout, &concat_cols(&parts, d), bias),
-            o,
+            proj: Dense::new(d, 2 * d, &proj, bias),
+            ctx_bias,
             gamma,
             beta,
         })
     }
 
     pub fn dim(&self) -> usize {
-        self.o.cin()
+        self.ctx_bias.len()
     }
 
     /// `x` holds `groups` sequences of `len` rows of width `d`; attention runs within each
@@ -116,26 +157,36 @@ impl Attention {
     pub fn forward(&self, x: &[f32], groups: usize, len: usize, s: AttnScratch<'_>, y: &mut [f32]) {
         let d = self.dim();
         let rows = groups * len;
-        self.qkv.forward(x, rows, s.qkv, false);
-        attend_parallel(
-            &s.qkv[..rows * 3 * d],
-            d,
-            len,
-            &mut s.scores[..len],
-            &mut s.ctx[..rows * d],
-        );
-        self.o.forward(s.ctx, rows, y, false);
-        // Residual and LayerNorm, row ranges over the pool.
         let (x, y) = (&x[..rows * d], &mut y[..rows * d]);
+        self.proj.forward(x, rows, s.proj, false);
+        attend_parallel(&s.proj[..rows * 2 * d], x, d, len, &mut s.scores[..len], y);
+        // Context bias, residual and LayerNorm, row ranges over the pool.
         let yp = SharedMut(y.as_mut_ptr());
         for_row_ranges(rows, d, &|r0, r1| {
             // SAFETY: each range's rows of `y` are written by its call alone; `y` outlives it.
             let ys = unsafe { yp.slice(r0 * d, (r1 - r0) * d) };
-            for (yv, &xv) in ys.iter_mut().zip(&x[r0 * d..r1 * d]) {
-                *yv += xv;
+            for (yr, xr) in ys
+                .chunks_exact_mut(d)
+                .zip(x[r0 * d..r1 * d].chunks_exact(d))
+            {
+                for ((yv, &xv), &cb) in yr.iter_mut().zip(xr).zip(&self.ctx_bias) {
+                    *yv += xv + cb;
+                }
             }
             layer_norm(ys, d, &self.gamma, &self.beta);
         });
+    }
+}
+
+/// A `[cin, cout]` weight as f32 (`w = q · s` for int8).
+fn dequantized(w: &Weights, cout: usize) -> Vec<f32> {
+    match w {
+        Weights::F32(v) => v.clone(),
+        Weights::I8 { q, scale } => q
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v as f32 * scale[i % cout])
+            .collect(),
     }
 }
 
@@ -146,18 +197,25 @@ const ATTEND_MAX_LEN: usize = 64;
 
 /// [`attend`] with the sequences spread over the kernels' worker pool: every sequence is
 /// computed exactly as on one thread (same results), nothing is allocated.
-fn attend_parallel(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
+fn attend_parallel(
+    proj: &[f32],
+    x: &[f32],
+    d: usize,
+    len: usize,
+    scores: &mut [f32],
+    ctx: &mut [f32],
+) {
     let groups = ctx.len() / (len * d).max(1);
     let tasks = groups.div_ceil(ATTEND_TASK_GROUPS);
     if len > ATTEND_MAX_LEN || tasks < 2 {
-        return attend(qkv, d, len, scores, ctx);
+        return attend(proj, x, d, len, scores, ctx);
     }
 
     // Tasks write disjoint sequences of `ctx` through it (below).
     let out = SharedMut(ctx.as_mut_ptr());
     crate::kernels::with_global_pool(|pool| {
         let Some(pool) = pool else {
-            return attend(qkv, d, len, scores, ctx);
+            return attend(proj, x, d, len, scores, ctx);
         };
         let out = &out;
         pool.run(tasks, &|t| {
@@ -165,60 +223,82 @@ fn attend_parallel(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &
             let g1 = (g0 + ATTEND_TASK_GROUPS).min(groups);
             let mut sc = [0f32; ATTEND_MAX_LEN];
             // SAFETY: task `t` alone writes sequences g0..g1 of `ctx`, which outlives `run`.
-            let c = unsafe {
-                std::slice::from_raw_parts_mut(out.get().add(g0 * len * d), (g1 - g0) * len * d)
-            };
-            let q = &qkv[g0 * len * 3 * d..g1 * len * 3 * d];
-            attend(q, d, len, &mut sc[..len], c);
+            let c = unsafe { out.slice(g0 * len * d, (g1 - g0) * len * d) };
+            let rows = g0 * len..g1 * len;
+            let p = &proj[rows.start * 2 * d..rows.end * 2 * d];
+            attend(
+                p,
+                &x[rows.start * d..rows.end * d],
+                d,
+                len,
+                &mut sc[..len],
+                c,
+            );
         });
     })
 }
 
-/// `ctx_i = Σ_j softmax_j(q_i·k_j / √d) v_j` within each sequence of `len` rows of `qkv`
-/// (`[q, k, v]`, `3d` wide), on the widest vectors the CPU has (no FMA: bit-identical on every
-/// path).
-fn attend(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
+/// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj` rows
+/// are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs (`d`), on
+/// the widest vectors the CPU has (no FMA: bit-identical on every path).
+fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx512(qkv, d, len, scores, ctx) };
+            return unsafe { attend_avx512(proj, x, d, len, scores, ctx) };
         }
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx2(qkv, d, len, scores, ctx) };
+            return unsafe { attend_avx2(proj, x, d, len, scores, ctx) };
         }
     }
-    attend_body(qkv, d, len, scores, ctx)
+    attend_body(proj, x, d, len, scores, ctx)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn attend_avx512(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    attend_body(qkv, d, len, scores, ctx)
+unsafe fn attend_avx512(
+    proj: &[f32],
+    x: &[f32],
+    d: usize,
+    len: usize,
+    scores: &mut [f32],
+    ctx: &mut [f32],
+) {
+    attend_body(proj, x, d, len, scores, ctx)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn attend_avx2(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    attend_body(qkv, d, len, scores, ctx)
+unsafe fn attend_avx2(
+    proj: &[f32],
+    x: &[f32],
+    d: usize,
+    len: usize,
+    scores: &mut [f32],
+    ctx: &mut [f32],
+) {
+    attend_body(proj, x, d, len, scores, ctx)
 }
 
 #[inline(always)]
-fn attend_body(qkv: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    let scale = (d as f32).sqrt();
-    let w = 3 * d;
-    for (g, cg) in qkv.chunks_exact(len * w).zip(ctx.chunks_exact_mut(len * d)) {
+fn attend_body(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
+    let w = 2 * d;
+    let seqs = proj
+        .chunks_exact(len * w)
+        .zip(x.chunks_exact(len * d))
+        .zip(ctx.chunks_exact_mut(len * d));
+    for ((pg, xg), cg) in seqs {
         for (i, ci) in cg.chunks_exact_mut(d).enumerate() {
-            let qi = &g[i * w..i * w + d];
-            for (j, sc) in scores.iter_mut().enumerate() {
-                *sc = dot(qi, &g[j * w + d..j * w + 2 * d]) / scale;
+            let si = &pg[i * w..i * w + d];
+            for (sc, xj) in scores.iter_mut().zip(xg.chunks_exact(d)) {
+                *sc = dot(si, xj);
             }
             softmax(scores);
             ci.fill(0.0);
-            for (j, &a) in scores.iter().enumerate() {
-                let vj = &g[j * w + 2 * d..(j + 1) * w];
-                for (c, &vv) in ci.iter_mut().zip(vj) {
+            for (&a, pj) in scores.iter().zip(pg.chunks_exact(w)) {
+                for (c, &vv) in ci.iter_mut().zip(&pj[d..]) {
                     *c += a * vv;
                 }
             }
@@ -463,8 +543,7 @@ impl Heads {
             .forward(&ws.vp_features, m, &mut ws.tokens, false);
         lap(ws, 5);
         let scratch = AttnScratch {
-            qkv: &mut ws.qkv,
-            ctx: &mut ws.ctx,
+            proj: &mut ws.proj,
             scores: &mut ws.scores,
         };
         self.attn4
@@ -558,8 +637,7 @@ impl Heads {
             ws.hidden.len() >= cap_rows * hw
                 && ws.grouped.len() >= cap_rows * d
                 && ws.attn16.len() >= cap_rows * d
-                && ws.qkv.len() >= cap_rows * 3 * d
-                && ws.ctx.len() >= cap_rows * d
+                && ws.proj.len() >= cap_rows * 2 * d
                 && ws.pool.len() >= cap_rows * pw
                 && ws.scores.len() >= ws.slots * sl
                 && ws.vp_features.len() >= m * p1,
@@ -569,8 +647,7 @@ impl Heads {
             hidden: SharedMut(ws.hidden.as_mut_ptr()),
             grouped: SharedMut(ws.grouped.as_mut_ptr()),
             attn16: SharedMut(ws.attn16.as_mut_ptr()),
-            qkv: SharedMut(ws.qkv.as_mut_ptr()),
-            ctx: SharedMut(ws.ctx.as_mut_ptr()),
+            proj: SharedMut(ws.proj.as_mut_ptr()),
             pool: SharedMut(ws.pool.as_mut_ptr()),
             scores: SharedMut(ws.scores.as_mut_ptr()),
             vp: SharedMut(ws.vp_features.as_mut_ptr()),
@@ -604,8 +681,7 @@ impl Heads {
                         hidden: b.hidden.slice(base * hw, cr * hw),
                         grouped: b.grouped.slice(base * d, cr * d),
                         attn16: b.attn16.slice(base * d, cr * d),
-                        qkv: b.qkv.slice(base * 3 * d, cr * 3 * d),
-                        ctx: b.ctx.slice(base * d, cr * d),
+                        proj: b.proj.slice(base * 2 * d, cr * 2 * d),
                         pool: b.pool.slice(base * pw, cr * pw),
                         scores: b.scores.slice(t * sl, ns),
                         vp: b.vp.slice(s0 * p1, n * p1),
@@ -682,8 +758,7 @@ impl Heads {
         }
         let t1 = stage_clock();
         let scratch = AttnScratch {
-            qkv: b.qkv,
-            ctx: b.ctx,
+            proj: b.proj,
             scores: b.scores,
         };
         self.attn16.forward(b.grouped, n, ns, scratch, b.attn16);
@@ -726,8 +801,7 @@ struct ChunkBufs {
     hidden: SharedMut<f32>,
     grouped: SharedMut<f32>,
     attn16: SharedMut<f32>,
-    qkv: SharedMut<f32>,
-    ctx: SharedMut<f32>,
+    proj: SharedMut<f32>,
     pool: SharedMut<f32>,
     scores: SharedMut<f32>,
     vp: SharedMut<f32>,
@@ -738,8 +812,7 @@ struct ChunkSlices<'a> {
     hidden: &'a mut [f32],
     grouped: &'a mut [f32],
     attn16: &'a mut [f32],
-    qkv: &'a mut [f32],
-    ctx: &'a mut [f32],
+    proj: &'a mut [f32],
     pool: &'a mut [f32],
     scores: &'a mut [f32],
     vp: &'a mut [f32],
@@ -799,9 +872,8 @@ pub struct HeadsWorkspace {
     pub score: Vec<f32>,
     /// Elapsed time per stage of the last [`Heads::run_seeds`], in [`STAGES`] order.
     pub timings: [(&'static str, Duration); STAGES.len()],
-    /// Attention scratch: `[rows, 3d]` projections and `[rows, d]` context.
-    qkv: Vec<f32>,
-    ctx: Vec<f32>,
+    /// Attention scratch: `[rows, 2d]` products (see [`Attention`]).
+    proj: Vec<f32>,
     scores: Vec<f32>,
     /// `[chunk·ns, max(g1, p1)]` output of either SharedMLP's last layer.
     pool: Vec<f32>,
@@ -864,8 +936,7 @@ impl HeadsWorkspace {
             width: z(m),
             score: z(m * cfg.num_score_classes),
             timings: STAGES.map(|s| (s, Duration::ZERO)),
-            qkv: z((crows * 3 * d).max(m * 4 * 3 * t)),
-            ctx: z((crows * d).max(m * 4 * t)),
+            proj: z((crows * 2 * d).max(m * 4 * 2 * t)),
             scores: z(slots * ns.max(4)),
             pool: z(crows * cfg.group_mlp[1].max(cfg.group_mlp2[1])),
             token_rows: z(m * t),
@@ -1052,14 +1123,14 @@ mod tests {
     fn attend_parallel_equals_attend() {
         let (d, len, groups) = (24, 16, 3 * ATTEND_TASK_GROUPS + 5);
         let mut r = crate::rng::SplitMix64::new(7);
-        let qkv: Vec<f32> = (0..groups * len * 3 * d)
-            .map(|_| r.unit_f64() as f32 * 2.0 - 1.0)
-            .collect();
+        let mut u =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| r.unit_f64() as f32 * 2.0 - 1.0).collect() };
+        let (proj, x) = (u(groups * len * 2 * d), u(groups * len * d));
         let (mut one, mut many) = (vec![0f32; groups * len * d], vec![0f32; groups * len * d]);
-        attend(&qkv, d, len, &mut [0f32; 16], &mut one);
+        attend(&proj, &x, d, len, &mut [0f32; 16], &mut one);
         let threads = crate::kernels::threads();
         crate::kernels::set_threads(2);
-        attend_parallel(&qkv, d, len, &mut [0f32; 16], &mut many);
+        attend_parallel(&proj, &x, d, len, &mut [0f32; 16], &mut many);
         crate::kernels::set_threads(threads);
         assert_eq!(one, many);
     }
@@ -1184,33 +1255,36 @@ mod tests {
             .collect()
     }
 
+    /// The folded attention (two products) against the module as written (four), in f64 on
+    /// the same weights.
     #[test]
     fn attention_matches_a_naive_implementation() {
         let cfg = ArchConfig::edge();
-        let a =
-            Attention::load(&cfg, &mut Hashed(7), "grasp_head.global_interaction_module").unwrap();
+        let prefix = "grasp_head.global_interaction_module";
+        let a = Attention::load(&cfg, &mut Hashed(7), prefix).unwrap();
+        // The same source again: the four linears exactly as the file holds them.
+        let mut src = Hashed(7);
+        let lin: Vec<Dense> = (0..4)
+            .map(|i| load_dense(&cfg, &mut src, &format!("{prefix}.msa.linears.{i}")).unwrap())
+            .collect();
         let (d, groups, len) = (a.dim(), 3, 4);
         let x: Vec<f32> = crate::golden::uniform(99, groups * len * d)
             .iter()
             .map(|&v| v as f32)
             .collect();
         let n = groups * len * d;
-        let (mut qkv, mut ctx_s, mut sc, mut y) =
-            (vec![0.0; 3 * n], vec![0.0; n], vec![0.0; len], vec![0.0; n]);
+        let (mut proj, mut sc, mut y) = (vec![0.0; 2 * n], vec![0.0; len], vec![0.0; n]);
         let s = AttnScratch {
-            qkv: &mut qkv,
-            ctx: &mut ctx_s,
+            proj: &mut proj,
             scores: &mut sc,
         };
         a.forward(&x, groups, len, s, &mut y);
 
-        let all = naive_linear(&x, &a.qkv);
-        let part = |p: usize| -> Vec<f32> {
-            all.chunks_exact(3 * d)
-                .flat_map(|r| r[p * d..(p + 1) * d].to_vec())
-                .collect()
-        };
-        let (qn, kn, vn) = (part(0), part(1), part(2));
+        let (qn, kn, vn) = (
+            naive_linear(&x, &lin[0]),
+            naive_linear(&x, &lin[1]),
+            naive_linear(&x, &lin[2]),
+        );
         let mut ctx = vec![0f32; n];
         for g in 0..groups {
             for i in 0..len {
@@ -1230,7 +1304,7 @@ mod tests {
                 }
             }
         }
-        let mut want = naive_linear(&ctx, &a.o);
+        let mut want = naive_linear(&ctx, &lin[3]);
         for (w, &xv) in want.iter_mut().zip(&x) {
             *w += xv;
         }
