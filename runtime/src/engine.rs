@@ -15,7 +15,7 @@ use crate::decode;
 use crate::fps::{Fps, Seeds};
 use crate::grasp::Grasp;
 use crate::heads::{Heads, HeadsWorkspace, CHUNK_SEEDS};
-use crate::input::CropMask;
+use crate::input::{CropMask, DepthFrame};
 use crate::model_format::{ArchConfig, FormatError, Model};
 use crate::nms::{self, NmsParams};
 use crate::rng::SplitMix64;
@@ -71,6 +71,10 @@ pub enum DetectError {
     NonFinite { index: usize },
     #[error("{0}")]
     Internal(String),
+    #[error("bad depth frame: {0}")]
+    BadDepth(String),
+    #[error("depth frame of {pixels} pixels exceeds the capacity of {cap} points")]
+    DepthTooLarge { pixels: usize, cap: usize },
 }
 
 /// The backbone's stored `final` features (a workspace that ran [`Backbone::forward`]).
@@ -254,21 +258,58 @@ impl Engine {
         &self.hws
     }
 
+    /// The capacities the engine was built with.
+    pub fn capacities(&self) -> Capacities {
+        self.caps
+    }
+
     /// Grasps for one cloud (camera frame, metres), best first.
     pub fn detect(&mut self, cloud: &[[f32; 3]]) -> Result<&[Grasp], DetectError> {
-        let mut clock = stage_clock();
+        let clock = self.begin(cloud.len());
+        self.prepare_points(cloud)?;
+        self.run(clock)
+    }
+
+    /// Grasps for one depth frame: the grasps, stats and errors [`Self::detect`] gives for the
+    /// cloud [`depth_to_points_into`](crate::input::depth_to_points_into) makes of it, without
+    /// making that cloud: the crop marks the kept pixels in one pass over the image and only the
+    /// sampled ones are back-projected (the `input` stage covers all of it). Frames of more
+    /// pixels than `max_input_points` are refused ([`DetectError::DepthTooLarge`]; convert
+    /// them and call [`Self::detect`]).
+    pub fn detect_depth(&mut self, frame: &DepthFrame) -> Result<&[Grasp], DetectError> {
+        frame
+            .validate()
+            .map_err(|e| DetectError::BadDepth(e.to_string()))?;
+        if frame.pixels() > self.caps.max_input_points {
+            return Err(DetectError::DepthTooLarge {
+                pixels: frame.pixels(),
+                cap: self.caps.max_input_points,
+            });
+        }
+        let clock = self.begin(0);
+        self.prepare_depth(frame)?;
+        self.run(clock)
+    }
+
+    /// Clears the last frame's results; the stage clock's start.
+    fn begin(&mut self, input_points: usize) -> Duration {
+        let clock = stage_clock();
+        self.timings.iter_mut().for_each(|t| t.1 = Duration::ZERO);
+        self.len = 0;
+        self.stats = FrameStats {
+            input_points,
+            ..Default::default()
+        };
+        clock
+    }
+
+    /// Everything after the input stage (which started at `clock`), on `points`.
+    fn run(&mut self, mut clock: Duration) -> Result<&[Grasp], DetectError> {
         let mut lap = |t: &mut [(&'static str, Duration)], i: usize| {
             let now = stage_clock();
             t[i].1 = now - clock;
             clock = now;
         };
-        self.timings.iter_mut().for_each(|t| t.1 = Duration::ZERO);
-        self.len = 0;
-        self.stats = FrameStats {
-            input_points: cloud.len(),
-            ..Default::default()
-        };
-        self.prepare_points(cloud)?;
         lap(&mut self.timings, 0);
         if self.points.is_empty() {
             return Ok(&self.grasps[..0]);
@@ -396,26 +437,52 @@ impl Engine {
         if self.opts.collision {
             self.cropped.extend(self.crop.iter().map(|i| cloud[i]));
         }
+        self.sample(n, |crop, picks, out| match picks {
+            Some(picks) => crop.gather(cloud, picks, out),
+            None => out.extend(crop.iter().map(|i| cloud[i])),
+        });
+        Ok(())
+    }
+
+    /// [`Self::prepare_points`] for the cloud of a depth frame, from the image.
+    fn prepare_depth(&mut self, frame: &DepthFrame) -> Result<(), DetectError> {
+        let (valid, n) = self
+            .crop
+            .build_depth(frame, self.opts.workspace)
+            .map_err(|index| DetectError::NonFinite { index })?;
+        self.stats.input_points = valid;
+        self.cropped.clear();
+        if self.opts.collision {
+            self.cropped.extend(self.crop.depth_points(frame));
+        }
+        self.sample(n, |crop, picks, out| match picks {
+            Some(picks) => crop.gather_depth(frame, picks, out),
+            None => out.extend(crop.depth_points(frame)),
+        });
+        Ok(())
+    }
+
+    /// Samples the network's points from the `n` kept points of the crop; `take(crop, picks,
+    /// out)` appends the kept points `picks` (or all of them, in order, for `None`).
+    fn sample(&mut self, n: usize, take: impl Fn(&CropMask, Option<&[u32]>, &mut Vec<[f32; 3]>)) {
         let want = self.cfg.num_points;
         // Re-seeded every frame: the same cloud gives the same sample.
         let mut rng = SplitMix64::new(0x5EED_0FEC_092A_5F00);
         self.points.clear();
         if n == 0 {
-            return Ok(());
+            return;
         }
         if n >= want {
             self.sampler.shuffle(n, want, &mut rng);
-            let picks = &self.sampler.lo[..want];
-            self.crop.gather(cloud, picks, &mut self.points);
+            take(&self.crop, Some(&self.sampler.lo[..want]), &mut self.points);
         } else {
-            self.points.extend(self.crop.iter().map(|i| cloud[i]));
+            take(&self.crop, None, &mut self.points);
             for _ in n..want {
                 let p = self.points[rng.below(n)];
                 self.points.push(p);
             }
         }
         self.stats.sampled_points = self.points.len();
-        Ok(())
     }
 }
 
@@ -565,6 +632,175 @@ mod tests {
             assert_eq!(a, e.points, "n={n}");
             assert_eq!(a.len(), 3000);
         }
+    }
+
+    fn grasp_bits(g: &[Grasp]) -> Vec<u32> {
+        g.iter()
+            .flat_map(|g| g.as_array())
+            .map(f32::to_bits)
+            .collect()
+    }
+
+    /// A depth frame straight into the engine gives the grasps, stats and errors of its cloud:
+    /// a synthetic tabletop (many points and few, with a mask, a box, the collision filter)
+    /// and, when the shared data is there, the GraspNet example frame with its mask.
+    #[test]
+    fn depth_frames_give_the_grasps_of_their_clouds() {
+        use crate::input::{depth_to_points_into, Intrinsics};
+        let model = small_model(Quantization::Int8PerChannel);
+        let k = Intrinsics {
+            fx: 300.0,
+            fy: 300.0,
+            cx: 80.5,
+            cy: 60.0,
+        };
+        // A 160×120 tabletop at 0.6 m with a box, holes every 11th pixel.
+        let (w, h) = (160usize, 120usize);
+        let u = crate::golden::uniform(3, w * h);
+        let depth: Vec<u16> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let box_ = (60..100).contains(&x) && (40..80).contains(&y);
+                match i % 11 {
+                    0 => 0,
+                    _ if box_ => 550 + (5.0 * u[i]) as u16,
+                    _ => 600 + (2.0 * u[i]) as u16,
+                }
+            })
+            .collect();
+        let mask: Vec<u8> = (0..w * h).map(|i| (i % w > 10) as u8).collect();
+        let mut opts = DetectOptions {
+            all_seeds: true,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&model, Capacities::for_model(&model), opts).unwrap();
+        let mut cloud = vec![[0f32; 3]; w * h];
+        let cases = [
+            (h, None, None, false),
+            (h, Some(&mask[..]), None, true),
+            (h, None, Some([-0.1, 0.1, -0.08, 0.1, 0.0, 0.7]), false),
+            (10, Some(&mask[..]), None, true), // fewer points than the network takes
+        ];
+        for (rows, m, ws, collision) in cases {
+            opts.workspace = ws;
+            opts.collision = collision;
+            opts.nms = collision;
+            e.set_options(opts);
+            let frame = DepthFrame {
+                depth: &depth[..w * rows],
+                width: w,
+                height: rows,
+                intrinsics: k,
+                depth_scale: 1000.0,
+                mask: m.map(|m| &m[..w * rows]),
+            };
+            let n = depth_to_points_into(frame.depth, w, rows, &k, 1000.0, frame.mask, &mut cloud);
+            let want = grasp_bits(e.detect(&cloud[..n]).unwrap());
+            let st = e.stats();
+            assert!(st.seeds > 0 && (collision || !want.is_empty()), "{st:?}");
+            let got = grasp_bits(e.detect_depth(&frame).unwrap());
+            assert_eq!(got, want, "rows {rows} mask {} box {ws:?}", m.is_some());
+            let sd = e.stats();
+            assert_eq!(
+                (
+                    sd.input_points,
+                    sd.sampled_points,
+                    sd.voxels,
+                    sd.seeds,
+                    sd.grasps
+                ),
+                (
+                    st.input_points,
+                    st.sampled_points,
+                    st.voxels,
+                    st.seeds,
+                    st.grasps
+                )
+            );
+        }
+        // Bad frames are refused, not a panic.
+        let short = DepthFrame {
+            depth: &depth[..100],
+            width: w,
+            height: h,
+            intrinsics: k,
+            depth_scale: 1000.0,
+            mask: None,
+        };
+        assert!(matches!(
+            e.detect_depth(&short),
+            Err(DetectError::BadDepth(_))
+        ));
+        let big = vec![1u16; 1281 * 720];
+        let big = DepthFrame {
+            depth: &big,
+            width: 1281,
+            height: 720,
+            ..short
+        };
+        assert!(matches!(
+            e.detect_depth(&big),
+            Err(DetectError::DepthTooLarge { .. })
+        ));
+        let tiny_scale = DepthFrame {
+            depth: &depth,
+            depth_scale: 1e-36,
+            ..short
+        };
+        let n = depth_to_points_into(&depth, w, h, &k, 1e-36, None, &mut cloud);
+        let want = e.detect(&cloud[..n]).map(|_| ()).unwrap_err().to_string();
+        let got = e
+            .detect_depth(&tiny_scale)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert_eq!(got, want);
+
+        // The GraspNet example frame with the repository's edge model (10 000 points).
+        let shared = std::env::var("ECONGRASP_SHARED")
+            .unwrap_or(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").into());
+        let dir = std::path::Path::new(&shared).join("data/graspnet_example");
+        if !dir.join("depth.png").exists() {
+            eprintln!("skipped: {} not found", dir.display());
+            return;
+        }
+        let d = crate::input::read_depth_png(&dir.join("depth.png")).unwrap();
+        let (_, _, mask) = crate::input::read_mask_png(&dir.join("workspace_mask.png")).unwrap();
+        let k: Intrinsics = "631.54864502,631.20751953,638.43517329,366.49904066"
+            .parse()
+            .unwrap();
+        let frame = DepthFrame {
+            depth: &d.data,
+            width: d.width,
+            height: d.height,
+            intrinsics: k,
+            depth_scale: 1000.0,
+            mask: Some(&mask),
+        };
+        let mut cloud = vec![[0f32; 3]; d.width * d.height];
+        let n = depth_to_points_into(
+            &d.data,
+            d.width,
+            d.height,
+            &k,
+            1000.0,
+            Some(&mask),
+            &mut cloud,
+        );
+        let edge = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../models/edge-init.int8.safetensors"
+        );
+        let model = Model::load(std::path::Path::new(edge)).unwrap();
+        let mut e = Engine::new(&model, Capacities::for_model(&model), opts).unwrap();
+        e.set_options(DetectOptions {
+            all_seeds: true,
+            ..Default::default()
+        });
+        let want = grasp_bits(e.detect(&cloud[..n]).unwrap());
+        assert_eq!(want.len(), 17 * 256);
+        assert_eq!(grasp_bits(e.detect_depth(&frame).unwrap()), want);
+        assert_eq!(e.stats().input_points, n);
     }
 
     /// The chunked final layer and chunked heads (the default) give exactly the grasps of the

@@ -237,6 +237,127 @@ unsafe fn depth_row_avx512(
     (u, n)
 }
 
+/// A depth frame handed to the engine as it is (no point cloud made first):
+/// [`CropMask::build_depth`] marks the pixels that become kept points in one pass over the
+/// image, and only the sampled ones are back-projected, with exactly the arithmetic of
+/// [`depth_to_points_into`] (same points, same order as its cloud).
+#[derive(Debug, Clone, Copy)]
+pub struct DepthFrame<'a> {
+    /// Row-major depth in sensor units (`width·height` values; 0 = no depth).
+    pub depth: &'a [u16],
+    pub width: usize,
+    pub height: usize,
+    pub intrinsics: Intrinsics,
+    /// Depth units per metre.
+    pub depth_scale: f32,
+    /// Optional workspace mask, one byte per pixel (0 = drop).
+    pub mask: Option<&'a [u8]>,
+}
+
+impl DepthFrame<'_> {
+    /// Pixels of the frame.
+    pub fn pixels(&self) -> usize {
+        self.width.saturating_mul(self.height)
+    }
+
+    /// Checks the sizes, the intrinsics and the scale.
+    pub fn validate(&self) -> Result<(), InputError> {
+        let n = self.pixels();
+        if self.width.checked_mul(self.height).is_none() || self.depth.len() < n {
+            return Err(InputError::Invalid(format!(
+                "depth frame {}×{} holds {} values",
+                self.width,
+                self.height,
+                self.depth.len()
+            )));
+        }
+        if let Some(m) = self.mask {
+            if m.len() < n {
+                return Err(InputError::Invalid(format!(
+                    "mask of {} values for a {}×{} depth frame",
+                    m.len(),
+                    self.width,
+                    self.height
+                )));
+            }
+        }
+        self.intrinsics.validate()?;
+        if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
+            return Err(InputError::Invalid(format!(
+                "depth scale {} must be finite and > 0",
+                self.depth_scale
+            )));
+        }
+        Ok(())
+    }
+
+    /// Whether pixel `i` becomes a point (nonzero depth, inside the mask).
+    #[inline]
+    fn valid(&self, i: usize) -> bool {
+        self.depth[i] != 0 && self.mask.is_none_or(|m| m[i] != 0)
+    }
+
+    fn projector(&self) -> Projector {
+        let k = &self.intrinsics;
+        Projector {
+            width: self.width.max(1),
+            cx: k.cx,
+            cy: k.cy,
+            ifx: 1.0 / k.fx,
+            ify: 1.0 / k.fy,
+            inv_s: 1.0 / self.depth_scale,
+        }
+    }
+}
+
+/// The constants of [`depth_to_points_into`]'s arithmetic for one frame.
+#[derive(Debug, Clone, Copy)]
+struct Projector {
+    width: usize,
+    cx: f32,
+    cy: f32,
+    ifx: f32,
+    ify: f32,
+    inv_s: f32,
+}
+
+impl Projector {
+    /// Row factor `(v − cy)/fy`, as [`depth_to_points_into`] computes it per row.
+    #[inline]
+    fn row(&self, v: usize) -> f32 {
+        (v as f32 - self.cy) * self.ify
+    }
+
+    /// The point of pixel `(u, row factor yf)` with depth `d`.
+    #[inline]
+    fn point(&self, u: usize, yf: f32, d: u16) -> [f32; 3] {
+        let z = d as f32 * self.inv_s;
+        [(u as f32 - self.cx) * z * self.ifx, yf * z, z]
+    }
+
+    /// Whether the point of every valid pixel of a `width × height` frame is finite and not at
+    /// the origin, so the crop without a box keeps them all. Rounding is monotone, so bounds
+    /// computed with the same operations bound every point: `z ≤ 65535·(1/s)`, `|x| ≤
+    /// max|u − cx|·z_max·(1/fx)`, `|y| ≤ max|yf|·z_max`, and `r² ≥ z_min²` with `z_min = 1/s`.
+    fn always_kept(&self, width: usize, height: usize) -> bool {
+        let zmax = 65535.0 * self.inv_s;
+        let zmin = self.inv_s;
+        let last = (width.max(1) - 1) as f32;
+        let du = (0.0 - self.cx).abs().max((last - self.cx).abs());
+        let yf = self.row(0).abs().max(self.row(height.max(1) - 1).abs());
+        let xmax = du * zmax * self.ifx;
+        let ymax = yf * zmax;
+        zmax.is_finite() && xmax.is_finite() && ymax.is_finite() && zmin * zmin > 0.0
+    }
+
+    /// The point of pixel `i` (row-major) of `depth`.
+    #[inline]
+    fn at(&self, depth: &[u16], i: usize) -> [f32; 3] {
+        let (v, u) = (i / self.width, i % self.width);
+        self.point(u, self.row(v), depth[i])
+    }
+}
+
 /// Which points of a cloud the engine keeps (inside the workspace box, not at the camera
 /// origin), as one bit per point, so the sampled points can be taken from the cloud without
 /// copying the cropped cloud: [`build`](Self::build) is one pass over the cloud (which also
@@ -296,6 +417,37 @@ impl CropMask {
             }
             mark(cloud, stride, n, &b, &mut self.bits)?;
         }
+        self.index();
+        Ok(self.kept)
+    }
+
+    /// [`build`](Self::build) for the cloud [`depth_to_points_into`] would make of `frame`
+    /// (stride 1), from the image itself: one bit per pixel, set for the pixels whose points
+    /// are kept; [`nth`](Self::nth) and [`iter`](Self::iter) then give pixel indices. Returns
+    /// (the cloud's size, the kept points), or `Err(index)` of the first point of that cloud that
+    /// is not finite. The frame must be valid ([`DepthFrame::validate`]); pixels past the
+    /// capacity are ignored (the engine refuses such frames first).
+    pub fn build_depth(
+        &mut self,
+        frame: &DepthFrame,
+        workspace: Option<[f32; 6]>,
+    ) -> Result<(usize, usize), usize> {
+        let n = frame.pixels().min(self.cap);
+        self.stride = 1;
+        self.bits.clear();
+        self.bits.resize(n.div_ceil(64), 0);
+        let b = workspace.unwrap_or(NO_WORKSPACE);
+        let valid = match mark_depth_split(frame, n, &b, &mut self.bits) {
+            Ok(v) => v,
+            // Its index in the cloud: the points before it.
+            Err(p) => return Err((0..p).filter(|&i| frame.valid(i)).count()),
+        };
+        self.index();
+        Ok((valid, self.kept))
+    }
+
+    /// The per-word prefix counts and block starts of the marked bits.
+    fn index(&mut self) {
         self.prefix.clear();
         let mut sum = 0u32;
         for &w in &self.bits {
@@ -315,7 +467,6 @@ impl CropMask {
                 self.first.push(w as u32);
             }
         }
-        Ok(self.kept)
     }
 
     /// Kept points of the last [`build`](Self::build).
@@ -337,14 +488,34 @@ impl CropMask {
     /// Appends `cloud[nth(c)]` for every `c` of `picks` to `out`, prefetching the points a few
     /// picks ahead (the picks are random, so each is a cache miss on a large cloud).
     pub fn gather(&self, cloud: &[[f32; 3]], picks: &[u32], out: &mut Vec<[f32; 3]>) {
+        self.gather_by(picks, |i| cloud[i].as_ptr() as *const i8, |i| cloud[i], out);
+    }
+
+    /// [`gather`](Self::gather) after [`build_depth`](Self::build_depth): the picked pixels'
+    /// points, back-projected as [`depth_to_points_into`] does.
+    pub fn gather_depth(&self, frame: &DepthFrame, picks: &[u32], out: &mut Vec<[f32; 3]>) {
+        let p = frame.projector();
+        let d = frame.depth;
+        self.gather_by(picks, |i| d[i..].as_ptr() as *const i8, |i| p.at(d, i), out);
+    }
+
+    /// Appends `point(nth(c))` for every `c` of `picks`, prefetching `addr(nth(c))` 16 picks
+    /// ahead.
+    fn gather_by(
+        &self,
+        picks: &[u32],
+        addr: impl Fn(usize) -> *const i8,
+        point: impl Fn(usize) -> [f32; 3],
+        out: &mut Vec<[f32; 3]>,
+    ) {
         const AHEAD: usize = 16;
         let fetch = |c: u32| {
             let i = self.nth(c as usize);
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: a prefetch of a valid address has no effect on memory (SSE is baseline).
+            // SAFETY: a prefetch of any address has no effect on memory (SSE is baseline).
             unsafe {
                 use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                _mm_prefetch::<_MM_HINT_T0>(cloud[i].as_ptr() as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(addr(i));
             }
             i
         };
@@ -357,8 +528,17 @@ impl CropMask {
             if let Some(&c) = picks.get(s + AHEAD) {
                 ring[s % AHEAD] = fetch(c);
             }
-            out.push(cloud[i]);
+            out.push(point(i));
         }
+    }
+
+    /// The points of the kept pixels after [`build_depth`](Self::build_depth), in order.
+    pub fn depth_points<'a>(
+        &'a self,
+        frame: &'a DepthFrame,
+    ) -> impl Iterator<Item = [f32; 3]> + 'a {
+        let p = frame.projector();
+        self.iter().map(move |i| p.at(frame.depth, i))
     }
 
     /// Cloud indices of the kept points, in order.
@@ -461,6 +641,247 @@ fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), 
     }
 }
 
+/// Marks the kept points of pixels `0..n` of a valid `frame` into `bits` (bit i: pixel i), a
+/// large frame in two halves (split on a word boundary) on the pool. `Ok(valid pixels)`, or
+/// `Err` of the first pixel whose point is not finite.
+fn mark_depth_split(
+    frame: &DepthFrame,
+    n: usize,
+    b: &[f32; 6],
+    bits: &mut [u64],
+) -> Result<usize, usize> {
+    let p = frame.projector();
+    let plain = *b == NO_WORKSPACE && p.always_kept(frame.width, frame.height);
+    let mark = |range: std::ops::Range<usize>, bits: &mut [u64]| match plain {
+        true => Ok(mark_valid(frame, range, bits, true)),
+        false => mark_depth(frame, &p, range, b, bits, true),
+    };
+    if n < PARALLEL_POINTS {
+        return mark(0..n, bits);
+    }
+    use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+    let split = n / 2 / 64 * 64;
+    let (lo, hi) = bits.split_at_mut(split / 64);
+    let bad = AtomicUsize::new(usize::MAX);
+    let valid = [AtomicUsize::new(0), AtomicUsize::new(0)];
+    let (wl, wh) = (SharedMut(lo.as_mut_ptr()), SharedMut(hi.as_mut_ptr()));
+    let (nl, nh) = (lo.len(), hi.len());
+    let task = |t: usize| {
+        let (range, w, len) = match t {
+            0 => (0..split, wl, nl),
+            _ => (split..n, wh, nh),
+        };
+        // SAFETY: the two tasks write the two disjoint halves of `bits`.
+        let words = unsafe { w.slice(0, len) };
+        match mark(range, words) {
+            Ok(v) => valid[t].store(v, Relaxed),
+            Err(i) => {
+                bad.fetch_min(i, Relaxed);
+            }
+        }
+    };
+    crate::kernels::run_tasks(2, &task);
+    match bad.into_inner() {
+        usize::MAX => Ok(valid.iter().map(|v| v.load(Relaxed)).sum()),
+        i => Err(i),
+    }
+}
+
+/// [`mark_depth`] when every valid pixel's point is kept ([`Projector::always_kept`], no
+/// workspace box): the bits are the valid pixels. Returns their number.
+/// `simd`: on AVX-512 where the CPU has it (false: the portable loop, for tests).
+fn mark_valid(
+    f: &DepthFrame,
+    range: std::ops::Range<usize>,
+    bits: &mut [u64],
+    simd: bool,
+) -> usize {
+    debug_assert!(range.start.is_multiple_of(64));
+    let mut i = range.start;
+    #[cfg(target_arch = "x86_64")]
+    {
+        if simd && std::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: the CPU has the feature; the range lies in the (valid) frame.
+            i = unsafe { mark_valid_avx512(f, range.clone(), bits) };
+        }
+    }
+    for k in i..range.end {
+        let j = k - range.start;
+        bits[j / 64] |= (f.valid(k) as u64) << (j % 64);
+    }
+    bits.iter().map(|w| w.count_ones() as usize).sum()
+}
+
+/// [`mark_valid`] on AVX-512 (BW), one word (64 pixels) at a time; returns the first pixel it
+/// did not handle.
+///
+/// # Safety
+/// The CPU has AVX-512BW; `range` lies in the frame and `bits` covers it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn mark_valid_avx512(
+    f: &DepthFrame,
+    range: std::ops::Range<usize>,
+    bits: &mut [u64],
+) -> usize {
+    use std::arch::x86_64::*;
+    let d = f.depth.as_ptr();
+    let mut i = range.start;
+    let mut w = 0;
+    while i + 64 <= range.end {
+        let lo = _mm512_loadu_si512(d.add(i) as *const _);
+        let hi = _mm512_loadu_si512(d.add(i + 32) as *const _);
+        let mut m = (_mm512_test_epi16_mask(lo, lo) as u64)
+            | ((_mm512_test_epi16_mask(hi, hi) as u64) << 32);
+        if let Some(mask) = f.mask {
+            let mv = _mm512_loadu_si512(mask.as_ptr().add(i) as *const _);
+            m &= _mm512_test_epi8_mask(mv, mv);
+        }
+        bits[w] = m;
+        w += 1;
+        i += 64;
+    }
+    i
+}
+
+/// Ors a 16-bit mask into `bits` at bit `at`.
+#[inline]
+fn or16(bits: &mut [u64], at: usize, m: u16) {
+    let (w, s) = (at / 64, at % 64);
+    bits[w] |= (m as u64) << s;
+    if s > 48 {
+        bits[w + 1] |= (m as u64) >> (64 - s);
+    }
+}
+
+/// [`mark_depth_split`] for pixels `range` (starting on a word boundary; `bits` starts at its
+/// first pixel), row by row on the widest vectors the CPU has (`simd`; false: the portable
+/// loop, for tests), the rest pixel by pixel.
+fn mark_depth(
+    f: &DepthFrame,
+    p: &Projector,
+    range: std::ops::Range<usize>,
+    b: &[f32; 6],
+    bits: &mut [u64],
+    simd: bool,
+) -> Result<usize, usize> {
+    debug_assert!(range.start.is_multiple_of(64));
+    let base = range.start;
+    let w = p.width;
+    let mut valid = 0;
+    let mut i = range.start;
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = simd && std::is_x86_feature_detected!("avx512f");
+    while i < range.end {
+        let (v, u0) = (i / w, i % w);
+        let row = i - u0;
+        let u1 = w.min(u0 + (range.end - i));
+        let yf = p.row(v);
+        let mut u = u0;
+        #[cfg(target_arch = "x86_64")]
+        {
+            if avx512 {
+                // SAFETY: the CPU has the feature; pixels row+u0..row+u1 are in the frame.
+                (u, valid) = unsafe { mark_depth_avx512(f, p, row, u0, u1, yf, b, bits, base) }
+                    .map(|(u, c)| (u, valid + c))?;
+            }
+        }
+        for u in u..u1 {
+            let k = row + u;
+            if !f.valid(k) {
+                continue;
+            }
+            valid += 1;
+            let q = p.point(u, yf, f.depth[k]);
+            if !finite(&q) {
+                return Err(k);
+            }
+            bits[(k - base) / 64] |= (keep(&q, b) as u64) << ((k - base) % 64);
+        }
+        i = row + u1;
+    }
+    Ok(valid)
+}
+
+/// Pixels `row + u0 .. row + u1` of [`mark_depth`] on AVX-512, 16 at a time: the points of
+/// [`depth_row_avx512`] (same arithmetic), the finiteness check and the comparisons of
+/// [`mark_avx512`]. Returns (the first pixel it did not handle, valid pixels seen), or `Err`
+/// of the first pixel whose point is not finite.
+///
+/// # Safety
+/// The CPU has AVX-512F; the pixels lie in the (valid) frame and `bits` covers them from `base`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn mark_depth_avx512(
+    f: &DepthFrame,
+    p: &Projector,
+    row: usize,
+    u0: usize,
+    u1: usize,
+    yf: f32,
+    b: &[f32; 6],
+    bits: &mut [u64],
+    base: usize,
+) -> Result<(usize, usize), usize> {
+    use std::arch::x86_64::*;
+    let (vcx, vyf, vifx, vs) = (
+        _mm512_set1_ps(p.cx),
+        _mm512_set1_ps(yf),
+        _mm512_set1_ps(p.ifx),
+        _mm512_set1_ps(p.inv_s),
+    );
+    let lanes = _mm512_setr_ps(
+        0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
+    );
+    let exp = _mm512_set1_epi32(0x7f80_0000);
+    let bv = b.map(|v| _mm512_set1_ps(v));
+    let zero = _mm512_setzero_ps();
+    let (dp, mp) = (
+        f.depth.as_ptr().add(row),
+        f.mask.map(|m| m.as_ptr().add(row)),
+    );
+    let mut valid = 0;
+    let mut u = u0;
+    while u + 16 <= u1 {
+        let d = _mm512_cvtepu16_epi32(_mm256_loadu_si256(dp.add(u) as *const _));
+        let mut m = _mm512_test_epi32_mask(d, d);
+        if let Some(mp) = mp {
+            let mv = _mm512_cvtepu8_epi32(_mm_loadu_si128(mp.add(u) as *const _));
+            m &= _mm512_test_epi32_mask(mv, mv);
+        }
+        if m != 0 {
+            valid += m.count_ones() as usize;
+            let z = _mm512_mul_ps(_mm512_cvtepi32_ps(d), vs);
+            let uf = _mm512_add_ps(_mm512_set1_ps(u as f32), lanes);
+            let x = _mm512_mul_ps(_mm512_mul_ps(_mm512_sub_ps(uf, vcx), z), vifx);
+            let y = _mm512_mul_ps(vyf, z);
+            let bad = |v: __m512| {
+                let e = _mm512_and_si512(_mm512_castps_si512(v), exp);
+                _mm512_mask_cmpeq_epi32_mask(m, e, exp)
+            };
+            let bad = bad(x) | bad(y) | bad(z);
+            if bad != 0 {
+                return Err(row + u + bad.trailing_zeros() as usize);
+            }
+            let r2 = _mm512_add_ps(
+                _mm512_add_ps(_mm512_mul_ps(x, x), _mm512_mul_ps(y, y)),
+                _mm512_mul_ps(z, z),
+            );
+            m &= _mm512_cmp_ps_mask::<_CMP_GT_OQ>(r2, zero);
+            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, bv[0])
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(x, bv[1]);
+            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, bv[2])
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, bv[3]);
+            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, bv[4])
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, bv[5]);
+            or16(bits, row + u - base, m);
+        }
+        u += 16;
+    }
+    Ok((u, valid))
+}
+
 /// [`mark`] for stride 1 on AVX-512: 16 points (three vectors) at a time, deinterleaved by
 /// two permutes per axis; the same comparisons and the same `x·x + y·y + z·z` (no FMA).
 #[cfg(target_arch = "x86_64")]
@@ -541,9 +962,46 @@ unsafe fn mark_avx512(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Res
     Ok(())
 }
 
-/// Position of the `r`-th set bit of `x` (r < popcount).
+/// `SELECT_IN_BYTE[b + 256·r]`: position of the `r`-th set bit of byte `b` (8 if none).
+static SELECT_IN_BYTE: [u8; 2048] = {
+    let mut t = [8u8; 2048];
+    let mut b = 0;
+    while b < 256 {
+        let (mut r, mut i) = (0, 0);
+        while i < 8 {
+            if b >> i & 1 == 1 {
+                t[b + 256 * r] = i as u8;
+                r += 1;
+            }
+            i += 1;
+        }
+        b += 1;
+    }
+    t
+};
+
+/// Position of the `r`-th set bit of `x` (r < popcount), branch-free (Vigna's broadword
+/// select): the bytes' running popcounts by one multiply, the byte holding the bit by a
+/// comparison in every byte at once, the bit within it from a table.
 #[inline]
 fn select(x: u64, r: u32) -> u32 {
+    const ONES: u64 = 0x0101_0101_0101_0101;
+    const MSBS: u64 = 0x80 * ONES;
+    let mut s = x - ((x >> 1) & 0x5555_5555_5555_5555);
+    s = (s & 0x3333_3333_3333_3333) + ((s >> 2) & 0x3333_3333_3333_3333);
+    s = (s + (s >> 4)) & 0x0f0f_0f0f_0f0f_0f0f;
+    // Byte i: set bits in bytes 0..=i (at most 64: no carry between bytes).
+    let sums = s.wrapping_mul(ONES);
+    // Bytes whose running count is at most r: the bytes wholly before the bit.
+    let before = (((r as u64 * ONES) | MSBS) - sums) & MSBS;
+    let place = (((before >> 7).wrapping_mul(ONES) >> 56) * 8) as u32;
+    let rank = r - (((sums << 8) >> place) & 0xff) as u32;
+    place + SELECT_IN_BYTE[(((x >> place) & 0xff) as usize) | (rank as usize) << 8] as u32
+}
+
+/// [`select`] bit by bit (the reference of its test).
+#[cfg(test)]
+fn select_loop(x: u64, r: u32) -> u32 {
     let (mut x, mut r, mut base) = (x, r, 0);
     // Whole bytes first, then bits.
     loop {
@@ -1458,6 +1916,162 @@ mod tests {
         assert_eq!(m.build(&cloud, 1, None), Err(3));
     }
 
+    /// A `w × h` depth image with holes (zero depth), depths over the whole u16 range in a few
+    /// pixels, and a mask with holes.
+    fn depth_scene(w: usize, h: usize, seed: u64) -> (Vec<u16>, Vec<u8>) {
+        let u = crate::golden::uniform(seed, w * h);
+        let depth = u
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| match i % 29 {
+                0 => 0,
+                1 => 65535,
+                2 => 1,
+                _ => (600.0 + 400.0 * r) as u16,
+            })
+            .collect();
+        let mask = (0..w * h).map(|i| ((i / 7) % 5 != 0) as u8).collect();
+        (depth, mask)
+    }
+
+    /// The crop of a depth frame from the image keeps, counts, finds and back-projects exactly
+    /// what the crop of its cloud (`depth_to_points_into`) does, with and without a mask and a
+    /// box, on odd sizes, on both marking paths (AVX-512 or not), split over the pool or not.
+    #[test]
+    fn depth_crop_matches_the_crop_of_its_cloud() {
+        let k = Intrinsics {
+            fx: 631.5,
+            fy: 631.2,
+            cx: 20.4,
+            cy: 11.5,
+        };
+        let ws = [-0.02, 0.03, -0.5, 0.01, 0.0, 0.9];
+        for (w, h) in [
+            (37usize, 23usize),
+            (64, 2),
+            (1, 5),
+            (300, 251),
+            (16, 1),
+            (0, 3),
+        ] {
+            let (depth, mask) = depth_scene(w, h, (w * h) as u64);
+            let mut cloud = vec![[0f32; 3]; w * h];
+            let mut mc = CropMask::new(w * h + 1);
+            let mut md = CropMask::new(w * h + 1);
+            for m in [None, Some(&mask[..])] {
+                let frame = DepthFrame {
+                    depth: &depth,
+                    width: w,
+                    height: h,
+                    intrinsics: k,
+                    depth_scale: 1000.0,
+                    mask: m,
+                };
+                frame.validate().unwrap();
+                let n = depth_to_points_into(&depth, w, h, &k, 1000.0, m, &mut cloud);
+                let cloud = &cloud[..n];
+                for box_ in [None, Some(ws)] {
+                    let kept = mc.build(cloud, 1, box_).unwrap();
+                    assert_eq!(md.build_depth(&frame, box_), Ok((n, kept)), "{w}×{h}");
+                    let pts: Vec<[f32; 3]> = md.depth_points(&frame).collect();
+                    let want: Vec<[f32; 3]> = mc.iter().map(|i| cloud[i]).collect();
+                    assert_eq!(bits(&pts), bits(&want), "{w}×{h} {box_:?}");
+                    let picks: Vec<u32> = (0..kept as u32).rev().step_by(3).collect();
+                    let (mut a, mut b) = (Vec::new(), Vec::new());
+                    md.gather_depth(&frame, &picks, &mut a);
+                    mc.gather(cloud, &picks, &mut b);
+                    assert_eq!(bits(&a), bits(&b));
+                    // Both marking paths, plain and with the box, give the same bits.
+                    let p = frame.projector();
+                    let b6 = box_.unwrap_or(NO_WORKSPACE);
+                    let words = (w * h).div_ceil(64);
+                    let mut runs = Vec::new();
+                    for simd in [false, true] {
+                        let mut bits = vec![0u64; words];
+                        let c = mark_depth(&frame, &p, 0..w * h, &b6, &mut bits, simd);
+                        runs.push((c, bits));
+                        if box_.is_none() {
+                            let mut bits = vec![0u64; words];
+                            let c = mark_valid(&frame, 0..w * h, &mut bits, simd);
+                            runs.push((Ok(c), bits));
+                        }
+                    }
+                    assert!(runs.iter().all(|r| *r == runs[0]), "{w}×{h} {box_:?}");
+                    assert_eq!(runs[0].1, md.bits);
+                }
+            }
+        }
+    }
+
+    fn bits(p: &[[f32; 3]]) -> Vec<u32> {
+        p.iter().flatten().map(|v| v.to_bits()).collect()
+    }
+
+    /// Points that are not finite (a depth scale so small that far pixels overflow) or at the
+    /// origin (so large that z² underflows) are refused or dropped as the cloud's crop does.
+    #[test]
+    fn depth_crop_of_extreme_scales() {
+        let (w, h) = (45usize, 31usize);
+        let (depth, mask) = depth_scene(w, h, 3);
+        let k = Intrinsics {
+            fx: 631.5,
+            fy: 631.2,
+            cx: 20.4,
+            cy: 11.5,
+        };
+        let mut cloud = vec![[0f32; 3]; w * h];
+        let (mut mc, mut md) = (CropMask::new(w * h), CropMask::new(w * h));
+        for scale in [1e-35f32, 2e-34, 1e20, 3e38, 1e-3] {
+            for m in [None, Some(&mask[..])] {
+                let frame = DepthFrame {
+                    depth: &depth,
+                    width: w,
+                    height: h,
+                    intrinsics: k,
+                    depth_scale: scale,
+                    mask: m,
+                };
+                let n = depth_to_points_into(&depth, w, h, &k, scale, m, &mut cloud);
+                let want = mc.build(&cloud[..n], 1, None).map(|kept| (n, kept));
+                assert_eq!(md.build_depth(&frame, None), want, "scale {scale}");
+                if want.is_ok() {
+                    assert!(md.iter().eq(mc.iter().map(|i| {
+                        let mut c = 0;
+                        (0..w * h)
+                            .find(|&p| {
+                                frame.valid(p) && {
+                                    c += 1;
+                                    c == i + 1
+                                }
+                            })
+                            .unwrap()
+                    })));
+                }
+            }
+        }
+        let bad = DepthFrame {
+            depth: &depth[..10],
+            width: w,
+            height: h,
+            intrinsics: k,
+            depth_scale: 1000.0,
+            mask: None,
+        };
+        assert!(bad.validate().is_err());
+        let bad = DepthFrame {
+            depth: &depth,
+            mask: Some(&mask[..3]),
+            ..bad
+        };
+        assert!(bad.validate().is_err());
+        let bad = DepthFrame {
+            mask: None,
+            depth_scale: f32::NAN,
+            ..bad
+        };
+        assert!(bad.validate().is_err());
+    }
+
     #[test]
     fn select_finds_the_rth_set_bit() {
         let x =
@@ -1467,6 +2081,14 @@ mod tests {
             assert_eq!(select(x, r as u32), b);
         }
         assert_eq!(select(u64::MAX, 63), 63);
+        let u = crate::golden::uniform(9, 4000);
+        for (i, c) in u.chunks_exact(2).enumerate() {
+            let x = (c[0].to_bits() ^ c[1].to_bits().rotate_left(29)) >> (i % 64);
+            let x = (if i % 5 == 0 { x & x >> 1 & x >> 2 } else { x }) | 1 << (i % 64);
+            for r in 0..x.count_ones() {
+                assert_eq!(select(x, r), select_loop(x, r), "{x:#x} {r}");
+            }
+        }
     }
 
     /// The vectorised rows give exactly the scalar formula's points, in order, with odd

@@ -154,6 +154,27 @@ impl Frame {
         ))
     }
 
+    /// A depth frame as the engine takes it ([`Engine::detect_depth`]).
+    fn depth_frame(&self) -> Option<input::DepthFrame<'_>> {
+        match self {
+            Frame::Cloud(_) => None,
+            Frame::Depth {
+                image,
+                mask,
+                k,
+                scale,
+                ..
+            } => Some(input::DepthFrame {
+                depth: &image.data,
+                width: image.width,
+                height: image.height,
+                intrinsics: *k,
+                depth_scale: *scale,
+                mask: mask.as_deref(),
+            }),
+        }
+    }
+
     /// The frame's points (a depth frame is converted again, in place).
     fn points(&mut self) -> &[[f32; 3]] {
         match self {
@@ -230,7 +251,13 @@ pub fn run(a: Args) -> Result<()> {
     }
     let opts = a.detect.options();
     let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
-    let depth_input = matches!(frame, Frame::Depth { .. });
+    // A depth frame goes to the engine as it is (its conversion is part of the engine's input
+    // stage) unless it has more pixels than the engine takes; then it is converted first, timed
+    // on its own.
+    let fused = frame
+        .depth_frame()
+        .is_some_and(|f| f.pixels() <= engine.capacities().max_input_points);
+    let depth_input = matches!(frame, Frame::Depth { .. }) && !fused;
 
     // Stage names, in pipeline order; timings are copied into preallocated sample vectors.
     let mut names: Vec<String> = Vec::new();
@@ -239,6 +266,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     for (e, _) in engine.timings() {
         match *e {
+            "input" if fused => names.push("depth+crop+sample".into()),
             "input" => names.push("crop+sample".into()),
             "backbone" => names.extend(
                 engine
@@ -263,10 +291,18 @@ pub fn run(a: Args) -> Result<()> {
         let t0 = Instant::now();
         // The conversion on the stages' clock (thread CPU time under ECONGRASP_BENCH_CLOCK=cpu),
         // the total always on the wall clock.
-        let c0 = econgrasp_runtime::engine::stage_clock();
-        let pts = frame.points();
-        let t_conv = econgrasp_runtime::engine::stage_clock() - c0;
-        engine.detect(pts)?;
+        let mut t_conv = std::time::Duration::ZERO;
+        match frame.depth_frame().filter(|_| fused) {
+            Some(f) => {
+                engine.detect_depth(&f)?;
+            }
+            None => {
+                let c0 = econgrasp_runtime::engine::stage_clock();
+                let pts = frame.points();
+                t_conv = econgrasp_runtime::engine::stage_clock() - c0;
+                engine.detect(pts)?;
+            }
+        }
         let total = t0.elapsed();
         let Some(rec) = record else { return Ok(()) };
         let st = engine.stats();
