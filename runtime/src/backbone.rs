@@ -365,10 +365,29 @@ impl Backbone {
     /// [`Self::forward`] computes; the time adds to the `final` slot.
     pub fn final_rows(&self, ws: &mut BackboneWorkspace, input_rows: &[u32], out: &mut [f32]) {
         let t0 = stage_clock();
+        self.trunk_rows_through(ws, &self.final_, input_rows, out);
+        let slot = &mut ws.timings[TIMED.len() - 1].1;
+        *slot += stage_clock() - t0;
+    }
+
+    /// `layer` (a 1×1 layer on the trunk's last features, as the final layer is) on the input
+    /// voxels `input_rows` into `out` (`[input_rows.len(), layer.cout()]`); not timed.
+    pub fn trunk_rows_through(
+        &self,
+        ws: &mut BackboneWorkspace,
+        layer: &Dense,
+        input_rows: &[u32],
+        out: &mut [f32],
+    ) {
+        assert_eq!(
+            layer.cin(),
+            self.final_.cin(),
+            "a layer on the trunk features"
+        );
         let n0 = ws.maps.level(0).len();
         let b8 = match ws.decoder_kept {
-            true => &ws.stages[8][..n0 * self.final_.cin()],
-            false => &ws.cat[..n0 * self.final_.cin()],
+            true => &ws.stages[8][..n0 * layer.cin()],
+            false => &ws.cat[..n0 * layer.cin()],
         };
         ws.final_idx.clear();
         if ws.inv_perm.is_empty() {
@@ -377,9 +396,7 @@ impl Backbone {
             ws.final_idx
                 .extend(input_rows.iter().map(|&i| ws.inv_perm[i as usize]));
         }
-        self.final_.forward_gather(b8, &ws.final_idx, out, false);
-        let slot = &mut ws.timings[TIMED.len() - 1].1;
-        *slot += stage_clock() - t0;
+        layer.forward_gather(b8, &ws.final_idx, out, false);
     }
 
     /// The final features of `input_rows` into the workspace's scratch, read back with

@@ -116,11 +116,17 @@ pub fn frame_flops(engine: &Engine) -> FrameFlops {
             );
             bb.push((timed[6 + i], 2 * (u + block(i + 5, lf))));
         }
-        bb.push((timed[10], 2 * macs(cfg, "backbone.final", n(0) as u64)));
+        // The final layer runs for the seeds' voxels only (the engine's graspable fold).
+        bb.push((
+            timed[10],
+            2 * macs(cfg, "backbone.final", stats.seeds as u64),
+        ));
     } else {
         bb.extend(timed[1..].iter().map(|&t| (t, 0)));
     }
-    let graspable = 2 * macs(cfg, "graspable.conv_graspable", stats.voxels as u64);
+    // Per voxel, the graspable layer composed with the final one (trunk width → logits).
+    let trunk = layer_spec(cfg, "backbone.final").cin as u64;
+    let graspable = 2 * stats.voxels as u64 * trunk * crate::heads::GRASPABLE_LOGITS as u64;
     let heads = head_flops(cfg, stats.seeds);
     let total = bb.iter().chain(&heads).map(|s| s.1).sum::<u64>() + graspable;
     FrameFlops {

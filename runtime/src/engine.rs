@@ -14,10 +14,11 @@ use crate::collision::{CollisionDetector, CollisionParams};
 use crate::decode;
 use crate::fps::{Fps, Seeds};
 use crate::grasp::Grasp;
-use crate::heads::{Heads, HeadsWorkspace, CHUNK_SEEDS};
+use crate::heads::{Heads, HeadsWorkspace, CHUNK_SEEDS, GRASPABLE_LAYER, GRASPABLE_LOGITS};
 use crate::input::{CropMask, DepthFrame};
-use crate::model_format::{ArchConfig, FormatError, Model};
+use crate::model_format::{layer_spec, ArchConfig, FormatError, Model, WeightSource};
 use crate::nms::{self, NmsParams};
+use crate::nn::Dense;
 use crate::rng::SplitMix64;
 use crate::voxel::Voxelizer;
 
@@ -77,12 +78,7 @@ pub enum DetectError {
     DepthTooLarge { pixels: usize, cap: usize },
 }
 
-/// The backbone's stored `final` features (a workspace that ran [`Backbone::forward`]).
-fn full(bws: &BackboneWorkspace) -> &[f32] {
-    bws.stage("final").map_or(&[][..], |s| s.1)
-}
-
-/// Voxels per chunk of the final 1×1 layer and the graspable head.
+/// Voxels per chunk of the graspable logits.
 const FINAL_CHUNK: usize = 256;
 
 /// Stages timed on every frame, in order.
@@ -151,10 +147,13 @@ pub struct Engine {
     seed_xyz: Vec<[f32; 3]>,
     /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds').
     rows: Vec<u32>,
-    /// Final features of one chunk of voxels (`FINAL_CHUNK × feat_dim`). The seeds' go to the
-    /// backbone's scratch instead (free once the trunk has run); the chunks have a buffer of
-    /// their own, small, which measured faster than the scratch (about 1 ms per frame).
-    final_chunk: Vec<f32>,
+    /// Graspable logits of one chunk of voxels (`FINAL_CHUNK × 3`).
+    logits_chunk: Vec<f32>,
+    /// The backbone's final 1×1 layer composed with the graspable head: both are linear with
+    /// nothing between, so every voxel's logits come straight from the trunk features at
+    /// `3 / feat_dim` of the final layer's cost, and the `feat_dim`-wide final features are
+    /// computed for the seeds only.
+    graspable_trunk: Dense,
     /// Keep every intermediate (full final features, all seeds' head buffers).
     keep: bool,
     grasps: Vec<Grasp>,
@@ -174,6 +173,15 @@ impl Engine {
         let mut src = model;
         let backbone = Backbone::new(&cfg, &mut src)?;
         let heads = Heads::new(&cfg, &mut src)?;
+        let graspable_trunk = {
+            let mut layer = |name: &str| {
+                let spec = layer_spec(&cfg, name);
+                src.layer(&spec).map(|(w, b)| (w, b, spec.cin))
+            };
+            let (wf, bf, cin) = layer("backbone.final")?;
+            let (wg, bg, _) = layer(GRASPABLE_LAYER)?;
+            Dense::composed((&wf, &bf, cin), (&wg, &bg, GRASPABLE_LOGITS))
+        };
         let n = cfg.num_points;
         let m = cfg.num_seeds;
         let caps = Capacities {
@@ -194,7 +202,8 @@ impl Engine {
             seeds: Seeds::new(),
             seed_xyz: Vec::with_capacity(m),
             rows: Vec::with_capacity(FINAL_CHUNK.max(m)),
-            final_chunk: vec![0.0; FINAL_CHUNK * cfg.feat_dim],
+            logits_chunk: vec![0.0; FINAL_CHUNK * GRASPABLE_LOGITS],
+            graspable_trunk,
             keep: false,
             grasps: vec![Grasp::default(); m],
             len: 0,
@@ -321,9 +330,8 @@ impl Engine {
         self.stats.voxels = self.voxelizer.coords().len();
         lap(&mut self.timings, 1);
 
-        // The final 1×1 layer's `[voxels, feat_dim]` output is not stored (unless intermediates
-        // are kept): it runs in chunks of voxels straight into the graspable head, and again
-        // for the seeds' voxels; the rows are computed exactly as a full pass computes them.
+        // The final 1×1 layer runs for the seeds' voxels only; every voxel's graspable logits
+        // come from the trunk through `graspable_trunk` (see there).
         let nvox = self.voxelizer.coords().len();
         let coords = self.voxelizer.coords();
         let run = if self.keep {
@@ -334,24 +342,17 @@ impl Engine {
         run.map_err(|e| DetectError::Internal(e.to_string()))?;
         lap(&mut self.timings, 2);
 
-        // Graspable head per voxel: the points of a voxel share its feature.
-        match self.keep {
-            true => self
-                .heads
-                .graspable(&mut self.hws, full(&self.bws), nvox)
-                .map_err(|e| DetectError::Internal(e.to_string()))?,
-            false => {
-                for v0 in (0..nvox).step_by(FINAL_CHUNK) {
-                    let n = FINAL_CHUNK.min(nvox - v0);
-                    self.rows.clear();
-                    self.rows.extend(v0 as u32..(v0 + n) as u32);
-                    let out = &mut self.final_chunk[..n * self.cfg.feat_dim];
-                    self.backbone.final_rows(&mut self.bws, &self.rows, out);
-                    self.heads
-                        .graspable_at(&mut self.hws, out, n, v0)
-                        .map_err(|e| DetectError::Internal(e.to_string()))?;
-                }
-            }
+        // Graspable logits per voxel (the points of a voxel share them), in chunks of voxels.
+        for v0 in (0..nvox).step_by(FINAL_CHUNK) {
+            let n = FINAL_CHUNK.min(nvox - v0);
+            self.rows.clear();
+            self.rows.extend(v0 as u32..(v0 + n) as u32);
+            let out = &mut self.logits_chunk[..n * GRASPABLE_LOGITS];
+            self.backbone
+                .trunk_rows_through(&mut self.bws, &self.graspable_trunk, &self.rows, out);
+            self.heads
+                .graspable_logits_at(&mut self.hws, out, n, v0)
+                .map_err(|e| DetectError::Internal(e.to_string()))?;
         }
         self.candidates.clear();
         let inverse = self.voxelizer.inverse();

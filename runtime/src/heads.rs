@@ -28,7 +28,7 @@ use crate::cylinder::Cylinder;
 use crate::kernels::pool::SharedMut;
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
-use crate::nn::{layer_norm, Dense};
+use crate::nn::{dequantized, fold_product, layer_norm, Dense};
 use crate::views;
 
 /// Why a head run was refused.
@@ -47,6 +47,10 @@ pub enum HeadsError {
         got: usize,
     },
 }
+
+/// The graspable head's layer, and its outputs per row: objectness (2) and graspness.
+pub const GRASPABLE_LAYER: &str = "graspable.conv_graspable";
+pub const GRASPABLE_LOGITS: usize = 3;
 
 /// Named stages of [`Heads::run_seeds`], in order, for [`HeadsWorkspace::timings`].
 pub const STAGES: [&str; 8] = [
@@ -108,41 +112,31 @@ impl Attention {
             b.push(bi);
         }
         let (gamma, beta) = load_layer_norm(cfg, src, &format!("{prefix}.norm1"))?;
-        let (wq, wk, wv, wo) = (&w[0], &w[1], &w[2], &w[3]);
         let inv = 1.0 / (d as f64).sqrt();
-        // `[d, 2d]` rows: `Wqk[i] | Wvo[i]`, the products summed in f64.
-        let mut proj = vec![0f32; d * 2 * d];
+        let kt: Vec<f32> = (0..d * d).map(|i| w[1][(i % d) * d + i / d]).collect();
+        let (qk, bqk) = (
+            fold_product(&w[0], &kt, d, d, d),
+            fold_product(&b[0], &kt, 1, d, d),
+        );
+        let (vo, bvo) = (
+            fold_product(&w[2], &w[3], d, d, d),
+            fold_product(&b[2], &w[3], 1, d, d),
+        );
+        // `[d, 2d]` rows: `Wqk[i] | Wvo[i]`.
+        let mut proj = Vec::with_capacity(2 * d * d);
         for i in 0..d {
-            let row = &mut proj[i * 2 * d..(i + 1) * 2 * d];
-            for j in 0..d {
-                let qk: f64 = (0..d)
-                    .map(|c| wq[i * d + c] as f64 * wk[j * d + c] as f64)
-                    .sum();
-                let vo: f64 = (0..d)
-                    .map(|c| wv[i * d + c] as f64 * wo[c * d + j] as f64)
-                    .sum();
-                row[j] = (qk * inv) as f32;
-                row[d + j] = vo as f32;
-            }
+            proj.extend(qk[i * d..(i + 1) * d].iter().map(|v| v * inv));
+            proj.extend_from_slice(&vo[i * d..(i + 1) * d]);
         }
-        let mut bias = vec![0f32; 2 * d];
-        let mut ctx_bias = vec![0f32; d];
-        for j in 0..d {
-            let qk: f64 = (0..d).map(|c| b[0][c] as f64 * wk[j * d + c] as f64).sum();
-            let vo: f64 = (0..d).map(|c| b[2][c] as f64 * wo[c * d + j] as f64).sum();
-            bias[j] = (qk * inv) as f32;
-            ctx_bias[j] = (vo + b[3][j] as f64) as f32;
-        }
-        // An int8 file gets an int8 product, quantised per output column like the exporter's.
-        let proj = if int8 {
-            let (q, scale) = crate::model_format::quantize_per_channel(&proj, 2 * d);
-            Weights::I8 { q, scale }
-        } else {
-            Weights::F32(proj)
-        };
+        let mut bias: Vec<f64> = bqk.iter().map(|v| v * inv).collect();
+        bias.resize(2 * d, 0.0);
         Ok(Attention {
-            proj: Dense::new(d, 2 * d, &proj, bias),
-            ctx_bias,
+            proj: Dense::folded(d, 2 * d, &proj, &bias, int8),
+            ctx_bias: bvo
+                .iter()
+                .zip(&b[3])
+                .map(|(v, &o)| (v + o as f64) as f32)
+                .collect(),
             gamma,
             beta,
         })
@@ -175,18 +169,6 @@ impl Attention {
             }
             layer_norm(ys, d, &self.gamma, &self.beta);
         });
-    }
-}
-
-/// A `[cin, cout]` weight as f32 (`w = q · s` for int8).
-fn dequantized(w: &Weights, cout: usize) -> Vec<f32> {
-    match w {
-        Weights::F32(v) => v.clone(),
-        Weights::I8 { q, scale } => q
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| v as f32 * scale[i % cout])
-            .collect(),
     }
 }
 
@@ -397,7 +379,7 @@ impl Heads {
         Ok(Heads {
             cfg: cfg.clone(),
             cylinder: Cylinder::from_arch(cfg),
-            graspable: load_dense(cfg, src, "graspable.conv_graspable")?,
+            graspable: load_dense(cfg, src, GRASPABLE_LAYER)?,
             view_conv1: load_dense(cfg, src, "view.conv1")?,
             view_conv2: load_dense(cfg, src, "view.conv2")?,
             group0_xyz: Dense::new(3, g0, &w_xyz, vec![0.0; g0]),
@@ -443,8 +425,29 @@ impl Heads {
     ) -> Result<(), HeadsError> {
         check_capacity("graspable rows", at + rows, ws.max_points)?;
         check_len("graspable features", rows * self.cfg.feat_dim, feat.len())?;
-        self.graspable
-            .forward(feat, rows, &mut ws.graspable[at * 3..], false);
+        self.graspable.forward(
+            feat,
+            rows,
+            &mut ws.graspable[at * GRASPABLE_LOGITS..],
+            false,
+        );
+        ws.graspable_rows = at + rows;
+        Ok(())
+    }
+
+    /// [`Self::graspable_at`] from logits computed elsewhere (`[rows, GRASPABLE_LOGITS]`: the
+    /// engine runs the graspable layer composed with the backbone's final one).
+    pub fn graspable_logits_at(
+        &self,
+        ws: &mut HeadsWorkspace,
+        logits: &[f32],
+        rows: usize,
+        at: usize,
+    ) -> Result<(), HeadsError> {
+        check_capacity("graspable rows", at + rows, ws.max_points)?;
+        check_len("graspable logits", rows * GRASPABLE_LOGITS, logits.len())?;
+        let g = GRASPABLE_LOGITS;
+        ws.graspable[at * g..(at + rows) * g].copy_from_slice(logits);
         ws.graspable_rows = at + rows;
         Ok(())
     }
@@ -452,7 +455,7 @@ impl Heads {
     /// Seed mask of row `i` of the last [`Self::graspable`] run:
     /// `argmax(objectness) == 1 && graspness > graspness_threshold`.
     pub fn is_graspable(&self, ws: &HeadsWorkspace, i: usize) -> bool {
-        let r = &ws.graspable[i * 3..i * 3 + 3];
+        let r = &ws.graspable[i * GRASPABLE_LOGITS..(i + 1) * GRASPABLE_LOGITS];
         r[1] > r[0] && r[2] > self.cfg.graspness_threshold
     }
 
@@ -917,7 +920,7 @@ impl HeadsWorkspace {
             keep_all,
             graspable_rows: 0,
             seeds: 0,
-            graspable: z(max_points * 3),
+            graspable: z(max_points * GRASPABLE_LOGITS),
             view_score: z(m * cfg.num_views),
             view: vec![0; m],
             view_rot: vec![[0.0; 9]; m],

@@ -209,6 +209,66 @@ pub fn fold_batch_norm(
         .collect()
 }
 
+/// A `[cin, cout]` weight as f32 (`w = q · s` for int8).
+pub fn dequantized(w: &Weights, cout: usize) -> Vec<f32> {
+    match w {
+        Weights::F32(v) => v.clone(),
+        Weights::I8 { q, scale } => q
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v as f32 * scale[i % cout])
+            .collect(),
+    }
+}
+
+/// `a · b` for row-major `a [n, k]` and `b [k, m]`, summed in f64: weights of two linear layers
+/// folded into one at load time (no visible error added).
+pub fn fold_product(a: &[f32], b: &[f32], n: usize, k: usize, m: usize) -> Vec<f64> {
+    assert!(a.len() == n * k && b.len() == k * m, "fold_product shapes");
+    let mut out = vec![0f64; n * m];
+    for (i, row) in out.chunks_exact_mut(m).enumerate() {
+        for (c, bc) in b.chunks_exact(m).enumerate() {
+            let av = a[i * k + c] as f64;
+            for (o, &bv) in row.iter_mut().zip(bc) {
+                *o += av * bv as f64;
+            }
+        }
+    }
+    out
+}
+
+impl Dense {
+    /// A layer built from folded f64 weights `[cin, cout]` and bias: int8 per output column
+    /// (as the exporter quantises) when `int8`, so a folded layer keeps its model's precision.
+    pub fn folded(cin: usize, cout: usize, w: &[f64], bias: &[f64], int8: bool) -> Dense {
+        let w: Vec<f32> = w.iter().map(|&v| v as f32).collect();
+        let w = if int8 {
+            let (q, scale) = crate::model_format::quantize_per_channel(&w, cout);
+            Weights::I8 { q, scale }
+        } else {
+            Weights::F32(w)
+        };
+        Dense::new(cin, cout, &w, bias.iter().map(|&v| v as f32).collect())
+    }
+
+    /// Two linear layers with nothing between, `(x·W1 + b1)·W2 + b2`, as one:
+    /// `x·(W1 W2) + (b1 W2 + b2)` (int8 when either is).
+    pub fn composed(
+        (w1, b1, cin): (&Weights, &[f32], usize),
+        (w2, b2, cout): (&Weights, &[f32], usize),
+    ) -> Dense {
+        let mid = b1.len();
+        let (a, b) = (dequantized(w1, mid), dequantized(w2, cout));
+        let w = fold_product(&a, &b, cin, mid, cout);
+        let mut bias = fold_product(b1, &b, 1, mid, cout);
+        for (o, &v) in bias.iter_mut().zip(b2) {
+            *o += v as f64;
+        }
+        let int8 = [w1, w2].iter().any(|w| matches!(w, Weights::I8 { .. }));
+        Dense::folded(cin, cout, &w, &bias, int8)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
