@@ -18,6 +18,7 @@ use std::time::Duration;
 use crate::engine::stage_clock;
 
 use crate::kernel_map::{CoordHierarchy, KernelMap};
+use crate::kernels::pool::SharedMut;
 use crate::kernels::{QuantBuf, Weights};
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerSpec, WeightSource};
 use crate::nn::Dense;
@@ -97,8 +98,8 @@ impl BasicBlock {
         self.conv2
             .forward(map, &tmp[..n * self.conv1.cout()], out, n, false, xq);
         match &self.ds {
-            Some(_) => add_relu(&mut out[..n * c], &res[..n * c]),
-            None => add_relu(&mut out[..n * c], &x[..n * c]),
+            Some(_) => residual_relu(&mut out[..n * c], &res[..n * c]),
+            None => residual_relu(&mut out[..n * c], &x[..n * c]),
         }
     }
 
@@ -127,7 +128,118 @@ impl BasicBlock {
             }
             None => self.conv2.forward(map, h, res, n, false, xq),
         }
-        add_relu(&mut buf[..n * c], &res[..n * c]);
+        residual_relu(&mut buf[..n * c], &res[..n * c]);
+    }
+}
+
+/// [`add_relu`] (`y = max(y + r, 0)`, same bits: `max` gives +0 for a sum that is ±0 or NaN
+/// either way) on AVX-512 where the CPU has it.
+fn residual_relu(y: &mut [f32], r: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature.
+            return unsafe { residual_relu_avx512(y, r) };
+        }
+    }
+    add_relu(y, r)
+}
+
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn residual_relu_avx512(y: &mut [f32], r: &[f32]) {
+    use std::arch::x86_64::*;
+    let n = y.len().min(r.len());
+    let (py, pr) = (y.as_mut_ptr(), r.as_ptr());
+    let zero = _mm512_setzero_ps();
+    let mut i = 0;
+    while i < n {
+        let m = if n - i >= 16 {
+            u16::MAX
+        } else {
+            ((1u32 << (n - i)) - 1) as u16
+        };
+        let v = _mm512_add_ps(
+            _mm512_maskz_loadu_ps(m, py.add(i)),
+            _mm512_maskz_loadu_ps(m, pr.add(i)),
+        );
+        // vmaxps(v, 0): v where v > 0, else the second operand (+0, also for NaN).
+        _mm512_mask_storeu_ps(py.add(i), m, _mm512_max_ps(v, zero));
+        i += 16;
+    }
+}
+
+/// Rows from which [`concat`] splits over the pool.
+const PARALLEL_ROWS: usize = 2048;
+
+/// `cat[r] = [a[r], b[r]]` for rows `0..n`, `a` rows `ca` wide and `b` rows `cb` wide: the
+/// decoder's concatenation, in 64-byte moves on AVX-512 (two `memcpy` calls per row cost
+/// about as much as the bytes they move), a large level in two halves on the pool.
+fn concat(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize, n: usize) {
+    let w = ca + cb;
+    let (cat, a, b) = (&mut cat[..n * w], &a[..n * ca], &b[..n * cb]);
+    let rows = |cat: &mut [f32], r0: usize, r1: usize| {
+        let (a, b) = (&a[r0 * ca..r1 * ca], &b[r0 * cb..r1 * cb]);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the feature; the slices hold r1 − r0 rows each.
+                unsafe { concat_avx512(cat, a, ca, b, cb) };
+                return;
+            }
+        }
+        concat_portable(cat, a, ca, b, cb);
+    };
+    if n < PARALLEL_ROWS {
+        return rows(cat, 0, n);
+    }
+    let half = n / 2;
+    let out = SharedMut(cat.as_mut_ptr());
+    let task = |t: usize| {
+        let (r0, r1) = if t == 0 { (0, half) } else { (half, n) };
+        // SAFETY: the two tasks write the disjoint rows r0..r1 of `cat`.
+        rows(unsafe { out.slice(r0 * w, (r1 - r0) * w) }, r0, r1);
+    };
+    crate::kernels::run_tasks(2, &task);
+}
+
+/// [`concat`] on one thread, portably.
+fn concat_portable(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize) {
+    let w = ca + cb;
+    for (r, row) in cat.chunks_exact_mut(w).enumerate() {
+        row[..ca].copy_from_slice(&a[r * ca..(r + 1) * ca]);
+        row[ca..].copy_from_slice(&b[r * cb..(r + 1) * cb]);
+    }
+}
+
+/// [`concat_portable`] on AVX-512: 16 floats a move, a masked move for a width's last < 16.
+///
+/// # Safety
+/// The CPU has AVX-512F; `cat` holds the rows of `a` (`ca` wide) and `b` (`cb` wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn concat_avx512(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize) {
+    use std::arch::x86_64::*;
+    let w = ca + cb;
+    let n = cat.len() / w.max(1);
+    debug_assert!(a.len() == n * ca && b.len() == n * cb);
+    let part = |dst: *mut f32, src: *const f32, c: usize| {
+        let mut j = 0;
+        while j + 16 <= c {
+            _mm512_storeu_ps(dst.add(j), _mm512_loadu_ps(src.add(j)));
+            j += 16;
+        }
+        if j < c {
+            let m = ((1u32 << (c - j)) - 1) as u16;
+            _mm512_mask_storeu_ps(dst.add(j), m, _mm512_maskz_loadu_ps(m, src.add(j)));
+        }
+    };
+    let (o, pa, pb) = (cat.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+    for r in 0..n {
+        part(o.add(r * w), pa.add(r * ca), ca);
+        part(o.add(r * w + ca), pb.add(r * cb), cb);
     }
 }
 
@@ -335,10 +447,8 @@ impl Backbone {
             let skip = &stages[lf];
             let w = self.dec[i].conv1.cin();
             let (cu, cs) = (up.cout(), w - up.cout());
-            for r in 0..n(lf) {
-                cat[r * w..r * w + cu].copy_from_slice(&t_up[r * cu..(r + 1) * cu]);
-                cat[r * w + cu..(r + 1) * w].copy_from_slice(&skip[r * cs..(r + 1) * cs]);
-            }
+            let nl = n(lf);
+            concat(cat, t_up, cu, skip, cs, nl);
             let map = maps.submanifold(lf, 3);
             // `t_up` is consumed by the concatenation: it takes the residual.
             match keep {
@@ -565,6 +675,41 @@ mod tests {
     use super::*;
     use crate::model_format::{layers, LayerKind};
     use std::collections::HashMap;
+
+    /// The vector concatenation and residual join give the portable ones' bits, on odd widths
+    /// and lengths, split over the pool or not, with zeros of both signs and NaNs.
+    #[test]
+    fn concat_and_residual_match_the_portable_loops() {
+        let u = crate::golden::uniform(11, 80_000);
+        let mut v: Vec<f32> = u.iter().map(|&x| x as f32).collect();
+        for i in (0..v.len()).step_by(13) {
+            v[i] = [0.0, -0.0, f32::NAN, -f32::NAN, 1e-45, -1e-45][i % 6];
+        }
+        for (ca, cb, n) in [
+            (96, 16, 7),
+            (3, 17, 5),
+            (16, 0, 9),
+            (1, 1, 1),
+            (33, 31, 2100),
+        ] {
+            let (a, b) = (&v[..ca * n], &v[7..7 + cb * n]);
+            let mut want = vec![0f32; (ca + cb) * n];
+            concat_portable(&mut want, a, ca, b, cb);
+            let mut got = vec![1f32; (ca + cb) * n];
+            concat(&mut got, a, ca, b, cb, n);
+            let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{ca} {cb} {n}");
+        }
+        for len in [0usize, 1, 15, 16, 17, 1000, 39_001] {
+            let r = &v[999..999 + len];
+            let mut want = v[..len].to_vec();
+            add_relu(&mut want, r);
+            let mut got = v[..len].to_vec();
+            residual_relu(&mut got, r);
+            let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "len {len}");
+        }
+    }
 
     /// Random weights for any layer, recording the names asked for.
     struct RandomSource {
