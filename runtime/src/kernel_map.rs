@@ -328,6 +328,10 @@ struct Grid {
     cells: Vec<u32>,
     /// Cell of each row of the set.
     cell: Vec<u32>,
+    /// [`Grid::down`]'s occupancy bitmap of the coarse box (bit per cell) and the set bits
+    /// before each word: at most `64·max_voxels + 4096` cells.
+    occupied: Vec<u64>,
+    before: Vec<u32>,
     /// Cells per step in y and in z.
     sy: i64,
     sz: i64,
@@ -339,6 +343,8 @@ impl Grid {
             // Zeroed allocation: pages the frames never touch are never committed.
             cells: vec![0; cells.min(u32::MAX as usize)],
             cell: Vec::with_capacity(max_voxels),
+            occupied: Vec::with_capacity(max_voxels + 65),
+            before: Vec::with_capacity(max_voxels + 65),
             sy: 0,
             sz: 0,
         }
@@ -390,8 +396,10 @@ impl Grid {
     }
 
     /// The stride-2 coarse set of `fine` in key order, and each fine row's coarse row, by
-    /// marking the coarse cells and reading the box back in order (which is key order); false
-    /// (nothing written) when the box is too large for the grid or for a cheap scan.
+    /// marking the coarse cells in a bitmap of the coarse box and reading it back in order
+    /// (row-major is key order); a fine row's coarse row is the rank of its cell. False
+    /// (nothing written) when the box is too large for a cheap scan. The bitmap (16 KB for
+    /// 7 000 voxels) stays in L1/L2, where the same marks in the u32 grid missed the caches.
     fn down(&mut self, fine: &CoordSet, coarse: &mut CoordSet, parent: &mut [u32]) -> bool {
         let sh = fine.stride.trailing_zeros() + 1;
         let Some((lo, dims)) = Self::frame(&fine.coords, sh, 0) else {
@@ -401,41 +409,52 @@ impl Grid {
         if cells > self.cells.len() as i128 || cells > 64 * fine.len() as i128 + 4096 {
             return false;
         }
+        let cells = cells as usize;
         self.sy = dims[0];
         self.sz = dims[0] * dims[1];
         self.cell.clear();
+        self.occupied.clear();
+        self.occupied.resize(cells.div_ceil(64), 0);
         for c in &fine.coords {
             let idx = self.index(*c, sh, lo, 0);
-            self.cells[idx] = 1;
+            self.occupied[idx / 64] |= 1 << (idx % 64);
             self.cell.push(idx as u32);
         }
         let s2 = 1i32 << sh;
         let (nx, ny) = (dims[0] as usize, dims[1] as usize);
-        const CHUNK: usize = 16;
-        let box_cells = &mut self.cells[..cells as usize];
-        for (c0, chunk) in box_cells.chunks_mut(CHUNK).enumerate() {
-            if chunk.iter().all(|&v| v == 0) {
-                continue;
-            }
-            for (j, v) in chunk.iter_mut().enumerate() {
-                if *v != 0 {
-                    let idx = c0 * CHUNK + j;
-                    let (x, y, z) = (idx % nx, (idx / nx) % ny, idx / (nx * ny));
-                    let c = [
-                        (lo[0] + x as i32) * s2,
-                        (lo[1] + y as i32) * s2,
-                        (lo[2] + z as i32) * s2,
-                    ];
-                    coarse.coords.push(c);
-                    coarse.keys.push(pack(c));
-                    *v = coarse.keys.len() as u32;
+        // Cells ascend: the row (y, z) of the box is advanced, not divided out.
+        let (mut row_start, mut y, mut z) = (0usize, 0i32, 0i32);
+        self.before.clear();
+        let mut count = 0u32;
+        for (w, &word) in self.occupied.iter().enumerate() {
+            self.before.push(count);
+            let mut bits = word;
+            while bits != 0 {
+                let idx = w * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                while idx >= row_start + nx {
+                    row_start += nx;
+                    y += 1;
+                    if y as usize == ny {
+                        y = 0;
+                        z += 1;
+                    }
                 }
+                let c = [
+                    (lo[0] + (idx - row_start) as i32) * s2,
+                    (lo[1] + y) * s2,
+                    (lo[2] + z) * s2,
+                ];
+                coarse.coords.push(c);
+                coarse.keys.push(pack(c));
+                count += 1;
             }
         }
         for (p, &idx) in parent.iter_mut().zip(&self.cell) {
-            *p = self.cells[idx as usize] - 1;
+            let (w, b) = (idx as usize / 64, idx % 64);
+            *p = self.before[w] + (self.occupied[w] & ((1u64 << b) - 1)).count_ones();
         }
-        self.clear();
+        self.cell.clear();
         true
     }
 
