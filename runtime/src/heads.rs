@@ -11,11 +11,14 @@
 //!
 //! Activations are row-major `[rows, channels]` (the reference is channel-major). Every dense layer
 //! is an [`nn::Dense`], so the kernel behind [`crate::kernels::PackedMatrix`] serves all of them.
-//! Two rewrites change the arithmetic order only:
+//! Rewrites that change the arithmetic order only:
 //! - the first grouping layer sees `[local_xyz(3), feature(F)]` of a neighbour; its feature part
 //!   depends only on the neighbour, so it is computed once per seed (`M·F·C` instead of
 //!   `16·M·F·C`) and gathered, and only the 3 xyz columns run per grouped sample;
-//! - the four token convolutions run as one layer whose output row is the `[4, token_dim]` tokens.
+//! - the four token convolutions run as one layer whose output row is the `[4, token_dim]` tokens;
+//! - each attention's four products fold into two at load ([`crate::attention`]);
+//! - the engine runs the graspable layer composed with the backbone's final one on the trunk
+//!   features ([`Heads::graspable_logits_at`] takes its logits).
 //!
 //! All buffers live in [`HeadsWorkspace`], allocated once; the run functions do not allocate.
 
@@ -24,11 +27,12 @@ use std::time::Duration;
 
 use crate::engine::stage_clock;
 
+pub use crate::attention::{Attention, AttnScratch};
 use crate::cylinder::Cylinder;
 use crate::kernels::pool::SharedMut;
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
-use crate::nn::{dequantized, fold_product, layer_norm, Dense};
+use crate::nn::Dense;
 use crate::views;
 
 /// Why a head run was refused.
@@ -63,260 +67,6 @@ pub const STAGES: [&str; 8] = [
     "attn4",
     "outputs",
 ];
-
-/// Single-head self-attention block (`AttentionModule`, eval mode):
-/// `y = LayerNorm(x + o(softmax(q kᵀ / √d) v))` with `q, k, v = Linear(x)`; no FFN.
-///
-/// Folded at load into two `[d, d]` products instead of four (the same function; the
-/// arithmetic order differs, as from any other summation order):
-/// - `q_i·k_j = x_i Wq Wkᵀ x_jᵀ + bq Wkᵀ x_jᵀ + (terms constant in j)`, and the softmax over `j`
-///   ignores what is constant in `j`, so the score is `s_i · x_j` with `s_i = x_i Wqk + bqk`,
-///   `Wqk = Wq Wkᵀ/√d`, `bqk = bq Wkᵀ/√d`;
-/// - the softmax weights sum to 1, so `o(Σ_j p_ij v_j) = Σ_j p_ij (x_j Wv Wo) + (bv Wo + bo)`.
-///
-/// Both products run as one `[d, 2d]` layer (one pass over `x`, one quantisation for int8).
-#[derive(Debug, Clone)]
-pub struct Attention {
-    /// `Wqk | Wvo` side by side, bias `bqk | 0`: output row `[s(d), vo(d)]`.
-    pub proj: Dense,
-    /// `bv Wo + bo`, added to every context row.
-    pub ctx_bias: Vec<f32>,
-    pub gamma: Vec<f32>,
-    pub beta: Vec<f32>,
-}
-
-/// Caller-owned buffers of one [`Attention::forward`]: `proj` at least `rows × 2d`, and `len`
-/// scores.
-pub struct AttnScratch<'a> {
-    pub proj: &'a mut [f32],
-    pub scores: &'a mut [f32],
-}
-
-impl Attention {
-    fn load(
-        cfg: &ArchConfig,
-        src: &mut dyn WeightSource,
-        prefix: &str,
-    ) -> Result<Self, FormatError> {
-        // q, k, v, o as f32 `[d, d]` (all four are `[d, d]` in every preset's layer list).
-        let mut w = Vec::new();
-        let mut b = Vec::new();
-        let mut d = 0;
-        let mut int8 = false;
-        for i in 0..4 {
-            let spec = layer_spec(cfg, &format!("{prefix}.msa.linears.{i}"));
-            let (wi, bi) = load_checked(src, &spec)?;
-            d = spec.cin;
-            int8 |= matches!(wi, Weights::I8 { .. });
-            w.push(dequantized(&wi, spec.cout));
-            b.push(bi);
-        }
-        let (gamma, beta) = load_layer_norm(cfg, src, &format!("{prefix}.norm1"))?;
-        let inv = 1.0 / (d as f64).sqrt();
-        let kt: Vec<f32> = (0..d * d).map(|i| w[1][(i % d) * d + i / d]).collect();
-        let (qk, bqk) = (
-            fold_product(&w[0], &kt, d, d, d),
-            fold_product(&b[0], &kt, 1, d, d),
-        );
-        let (vo, bvo) = (
-            fold_product(&w[2], &w[3], d, d, d),
-            fold_product(&b[2], &w[3], 1, d, d),
-        );
-        // `[d, 2d]` rows: `Wqk[i] | Wvo[i]`.
-        let mut proj = Vec::with_capacity(2 * d * d);
-        for i in 0..d {
-            proj.extend(qk[i * d..(i + 1) * d].iter().map(|v| v * inv));
-            proj.extend_from_slice(&vo[i * d..(i + 1) * d]);
-        }
-        let mut bias: Vec<f64> = bqk.iter().map(|v| v * inv).collect();
-        bias.resize(2 * d, 0.0);
-        Ok(Attention {
-            proj: Dense::folded(d, 2 * d, &proj, &bias, int8),
-            ctx_bias: bvo
-                .iter()
-                .zip(&b[3])
-                .map(|(v, &o)| (v + o as f64) as f32)
-                .collect(),
-            gamma,
-            beta,
-        })
-    }
-
-    pub fn dim(&self) -> usize {
-        self.ctx_bias.len()
-    }
-
-    /// `x` holds `groups` sequences of `len` rows of width `d`; attention runs within each
-    /// sequence; the result goes to `y` (`groups·len × d`).
-    pub fn forward(&self, x: &[f32], groups: usize, len: usize, s: AttnScratch<'_>, y: &mut [f32]) {
-        let d = self.dim();
-        let rows = groups * len;
-        let (x, y) = (&x[..rows * d], &mut y[..rows * d]);
-        self.proj.forward(x, rows, s.proj, false);
-        attend_parallel(&s.proj[..rows * 2 * d], x, d, len, &mut s.scores[..len], y);
-        // Context bias, residual and LayerNorm, row ranges over the pool.
-        let yp = SharedMut(y.as_mut_ptr());
-        for_row_ranges(rows, d, &|r0, r1| {
-            // SAFETY: each range's rows of `y` are written by its call alone; `y` outlives it.
-            let ys = unsafe { yp.slice(r0 * d, (r1 - r0) * d) };
-            for (yr, xr) in ys
-                .chunks_exact_mut(d)
-                .zip(x[r0 * d..r1 * d].chunks_exact(d))
-            {
-                for ((yv, &xv), &cb) in yr.iter_mut().zip(xr).zip(&self.ctx_bias) {
-                    *yv += xv + cb;
-                }
-            }
-            layer_norm(ys, d, &self.gamma, &self.beta);
-        });
-    }
-}
-
-/// Sequences per task when [`attend`] is split over the kernels' worker pool.
-const ATTEND_TASK_GROUPS: usize = 16;
-/// Longest sequence whose scores fit a task's stack buffer (the heads use 16 and 4).
-const ATTEND_MAX_LEN: usize = 64;
-
-/// [`attend`] with the sequences spread over the kernels' worker pool: every sequence is
-/// computed exactly as on one thread (same results), nothing is allocated.
-fn attend_parallel(
-    proj: &[f32],
-    x: &[f32],
-    d: usize,
-    len: usize,
-    scores: &mut [f32],
-    ctx: &mut [f32],
-) {
-    let groups = ctx.len() / (len * d).max(1);
-    let tasks = groups.div_ceil(ATTEND_TASK_GROUPS);
-    if len > ATTEND_MAX_LEN || tasks < 2 {
-        return attend(proj, x, d, len, scores, ctx);
-    }
-
-    // Tasks write disjoint sequences of `ctx` through it (below).
-    let out = SharedMut(ctx.as_mut_ptr());
-    crate::kernels::with_global_pool(|pool| {
-        let Some(pool) = pool else {
-            return attend(proj, x, d, len, scores, ctx);
-        };
-        let out = &out;
-        pool.run(tasks, &|t| {
-            let g0 = t * ATTEND_TASK_GROUPS;
-            let g1 = (g0 + ATTEND_TASK_GROUPS).min(groups);
-            let mut sc = [0f32; ATTEND_MAX_LEN];
-            // SAFETY: task `t` alone writes sequences g0..g1 of `ctx`, which outlives `run`.
-            let c = unsafe { out.slice(g0 * len * d, (g1 - g0) * len * d) };
-            let rows = g0 * len..g1 * len;
-            let p = &proj[rows.start * 2 * d..rows.end * 2 * d];
-            attend(
-                p,
-                &x[rows.start * d..rows.end * d],
-                d,
-                len,
-                &mut sc[..len],
-                c,
-            );
-        });
-    })
-}
-
-/// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj` rows
-/// are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs (`d`), on
-/// the widest vectors the CPU has (no FMA: bit-identical on every path).
-fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx512(proj, x, d, len, scores, ctx) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx2(proj, x, d, len, scores, ctx) };
-        }
-    }
-    attend_body(proj, x, d, len, scores, ctx)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn attend_avx512(
-    proj: &[f32],
-    x: &[f32],
-    d: usize,
-    len: usize,
-    scores: &mut [f32],
-    ctx: &mut [f32],
-) {
-    attend_body(proj, x, d, len, scores, ctx)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn attend_avx2(
-    proj: &[f32],
-    x: &[f32],
-    d: usize,
-    len: usize,
-    scores: &mut [f32],
-    ctx: &mut [f32],
-) {
-    attend_body(proj, x, d, len, scores, ctx)
-}
-
-#[inline(always)]
-fn attend_body(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    let w = 2 * d;
-    let seqs = proj
-        .chunks_exact(len * w)
-        .zip(x.chunks_exact(len * d))
-        .zip(ctx.chunks_exact_mut(len * d));
-    for ((pg, xg), cg) in seqs {
-        for (i, ci) in cg.chunks_exact_mut(d).enumerate() {
-            let si = &pg[i * w..i * w + d];
-            for (sc, xj) in scores.iter_mut().zip(xg.chunks_exact(d)) {
-                *sc = dot(si, xj);
-            }
-            softmax(scores);
-            ci.fill(0.0);
-            for (&a, pj) in scores.iter().zip(pg.chunks_exact(w)) {
-                for (c, &vv) in ci.iter_mut().zip(&pj[d..]) {
-                    *c += a * vv;
-                }
-            }
-        }
-    }
-}
-
-/// Dot product with 8 independent partial sums, so the compiler can vectorise it.
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-#[inline(always)]
-fn softmax(x: &mut [f32]) {
-    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0;
-    for v in x.iter_mut() {
-        *v = (*v - m).exp();
-        sum += *v;
-    }
-    x.iter_mut().for_each(|v| *v /= sum);
-}
 
 /// Index of the largest value, the first one on ties (like `torch.max(dim)`).
 pub fn argmax(x: &[f32]) -> usize {
@@ -785,7 +535,7 @@ impl Heads {
 
 /// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
 /// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
-fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     let tasks = (crate::kernels::threads() * 2).min(rows / 16);
     if tasks < 2 || rows * width < 1 << 15 {
         return f(0, rows);
@@ -995,7 +745,7 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Head
 }
 
 /// Requests a layer and checks its weight and bias sizes against the spec.
-fn load_checked(
+pub(crate) fn load_checked(
     src: &mut dyn WeightSource,
     spec: &crate::model_format::LayerSpec,
 ) -> Result<(Weights, Vec<f32>), FormatError> {
@@ -1045,7 +795,7 @@ fn load_dense(
     Ok(Dense::new(spec.cin, spec.cout, &w, b))
 }
 
-fn load_layer_norm(
+pub(crate) fn load_layer_norm(
     cfg: &ArchConfig,
     src: &mut dyn WeightSource,
     name: &str,
@@ -1120,26 +870,6 @@ mod tests {
     use super::*;
     use crate::model_format::LayerSpec;
 
-    /// The pooled attention gives the single-threaded result bit for bit, also on a number of
-    /// sequences that does not fill the last task.
-    #[test]
-    fn attend_parallel_equals_attend() {
-        let (d, len, groups) = (24, 16, 3 * ATTEND_TASK_GROUPS + 5);
-        let mut r = crate::rng::SplitMix64::new(7);
-        let mut u =
-            |n: usize| -> Vec<f32> { (0..n).map(|_| r.unit_f64() as f32 * 2.0 - 1.0).collect() };
-        let (proj, x) = (u(groups * len * 2 * d), u(groups * len * d));
-        let (mut one, mut many) = (vec![0f32; groups * len * d], vec![0f32; groups * len * d]);
-        attend(&proj, &x, d, len, &mut [0f32; 16], &mut one);
-        let threads = crate::kernels::threads();
-        crate::kernels::set_threads(2);
-        attend_parallel(&proj, &x, d, len, &mut [0f32; 16], &mut many);
-        crate::kernels::set_threads(threads);
-        assert_eq!(one, many);
-    }
-
-    /// The grouping chunks and the cylinder query spread over two threads give the one-thread
-    /// results bit for bit, f32 and int8, in a chunked workspace and in one that keeps every seed.
     #[test]
     fn heads_on_two_threads_equal_one_thread() {
         let cfg = ArchConfig::edge();

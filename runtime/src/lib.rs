@@ -4,6 +4,7 @@
 //! the geometry (voxels, kernel maps, views, cylinder grouping, gripper), the grasp record,
 //! the kernels and the preallocated [`engine::Engine`].
 
+pub mod attention;
 pub mod backbone;
 pub mod bench;
 pub mod collision;
