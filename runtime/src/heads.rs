@@ -32,7 +32,7 @@ use crate::cylinder::Cylinder;
 use crate::kernels::pool::SharedMut;
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
-use crate::nn::Dense;
+use crate::nn::{dequantized, Dense};
 use crate::views;
 
 /// Why a head run was refused.
@@ -87,8 +87,9 @@ pub struct Heads {
     pub graspable: Dense,
     pub view_conv1: Dense,
     pub view_conv2: Dense,
-    /// `cy_group.mlps.layer0` split: rows 0..3 (local xyz, no bias) and rows 3.. (feature, bias).
-    pub group0_xyz: Dense,
+    /// `cy_group.mlps.layer0` split: rows 0..3 (local xyz, no bias; f32 `[3, g0]`, three
+    /// multiply-adds per output in [`group0_rows`]) and rows 3.. (feature, bias).
+    pub group0_xyz: Vec<f32>,
     pub group0_feat: Dense,
     pub group1: Dense,
     pub attn16: Attention,
@@ -132,7 +133,7 @@ impl Heads {
             graspable: load_dense(cfg, src, GRASPABLE_LAYER)?,
             view_conv1: load_dense(cfg, src, "view.conv1")?,
             view_conv2: load_dense(cfg, src, "view.conv2")?,
-            group0_xyz: Dense::new(3, g0, &w_xyz, vec![0.0; g0]),
+            group0_xyz: dequantized(&w_xyz, g0),
             group0_feat: Dense::new(f, g0, &w_feat, b0),
             group1: load_dense(cfg, src, "cy_group.mlps.layer1")?,
             attn16: Attention::load(cfg, src, "cy_group.local_interaction_module")?,
@@ -491,14 +492,14 @@ impl Heads {
         let p1 = cfg.group_mlp2[1];
         let (n, cr) = (xyz.len(), idx.len());
         let t0 = stage_clock();
-        // Layer0 = gathered per-seed feature part + per-sample xyz part, ReLU.
-        self.group0_xyz.forward(local, cr, b.hidden, false);
-        for (h, &k) in b.hidden[..cr * g0].chunks_exact_mut(g0).zip(idx) {
-            let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
-            for (hv, &fv) in h.iter_mut().zip(fp) {
-                *hv = (*hv + fv).max(0.0);
-            }
-        }
+        // Layer0 = per-sample xyz part + gathered per-seed feature part, ReLU.
+        group0_rows(
+            &self.group0_xyz,
+            local,
+            idx,
+            fproj,
+            &mut b.hidden[..cr * g0],
+        );
         // Layer1 goes through `pool`, then into `grouped` next to the seed xyz.
         self.group1.forward(b.hidden, cr, b.pool, true);
         for (r, (gr, mr)) in b.grouped[..cr * d]
@@ -535,6 +536,54 @@ impl Heads {
 
 /// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
 /// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
+/// `h_r = relu(local_r · Wxyz + fproj[idx_r])` for every sample row `r` (`Wxyz` `[3, g0]`): a
+/// three-deep product is all overhead as a GEMM, so it runs as three multiply-adds per output
+/// (no FMA: the same bits on every path), fused with the gathered feature part and the ReLU.
+fn group0_rows(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature.
+            return unsafe { group0_avx512(w, local, idx, fproj, hidden) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has the feature.
+            return unsafe { group0_avx2(w, local, idx, fproj, hidden) };
+        }
+    }
+    group0_body(w, local, idx, fproj, hidden)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn group0_avx512(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+    group0_body(w, local, idx, fproj, hidden)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn group0_avx2(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+    group0_body(w, local, idx, fproj, hidden)
+}
+
+#[inline(always)]
+fn group0_body(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+    let g0 = w.len() / 3;
+    let (w0, rest) = w.split_at(g0);
+    let (w1, w2) = rest.split_at(g0);
+    let rows = hidden
+        .chunks_exact_mut(g0)
+        .zip(local.chunks_exact(3))
+        .zip(idx);
+    for ((h, l), &k) in rows {
+        let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
+        let (l0, l1, l2) = (l[0], l[1], l[2]);
+        for ((((hv, &a), &b), &c), &f) in h.iter_mut().zip(w0).zip(w1).zip(w2).zip(fp) {
+            *hv = (l0 * a + l1 * b + l2 * c + f).max(0.0);
+        }
+    }
+}
+
 pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     let tasks = (crate::kernels::threads() * 2).min(rows / 16);
     if tasks < 2 || rows * width < 1 << 15 {
