@@ -117,7 +117,19 @@ impl Voxelizer {
         self.point_coords.clear();
         let lim = MAX_ABS_COORD as f32;
         let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
-        for (i, p) in points.iter().enumerate() {
+        let mut first = 0;
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                self.point_coords.resize(points.len(), [0; 3]);
+                // SAFETY: the CPU has the feature; `point_coords` holds a row per point.
+                first = unsafe {
+                    coords_avx512(points, voxel_size, &mut self.point_coords, &mut lo, &mut hi)
+                };
+                self.point_coords.truncate(first);
+            }
+        }
+        for (i, p) in points.iter().enumerate().skip(first) {
             let mut c = [0i32; 3];
             for a in 0..3 {
                 let v = (p[a] / voxel_size).floor();
@@ -145,8 +157,9 @@ impl Voxelizer {
         }
         self.cells.clear();
         self.cells.extend(self.point_coords.iter().map(|c| {
-            let r = [0, 1, 2].map(|a| (c[a] - lo[a]) as u64);
-            (r[0] + dims[0] * (r[1] + dims[1] * r[2])) as u32
+            let r = [0, 1, 2].map(|a| (c[a] - lo[a]) as u32);
+            // Below `span` ≤ u32::MAX: the u32 products cannot wrap.
+            r[0] + dims[0] as u32 * (r[1] + dims[1] as u32 * r[2])
         }));
         self.order.clear();
         self.order.extend(0..points.len() as u32);
@@ -243,6 +256,109 @@ impl Voxelizer {
     }
 }
 
+/// The first loop of [`Voxelizer::voxelize`] on AVX-512, 16 points a step: `floor(p / s)` per
+/// axis (the same division, an exact floor), the box's corners. Stops before the first group
+/// holding a point that is out of range (the scalar loop then finds and reports it). Returns
+/// the points done.
+///
+/// # Safety
+/// The CPU has AVX-512F; `out` holds `points.len()` rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn coords_avx512(
+    points: &[[f32; 3]],
+    voxel_size: f32,
+    out: &mut [[i32; 3]],
+    lo: &mut [i32; 3],
+    hi: &mut [i32; 3],
+) -> usize {
+    use std::arch::x86_64::*;
+    // Float 3j + a is axis a of point j: `gather[a]` picks axis a of the 16 points from the
+    // 48 floats (first two vectors, then the third); `scatter[q]` builds output vector q.
+    let mut gi = [[0i32; 16]; 3];
+    let mut gj = [[0i32; 16]; 3];
+    for a in 0..3 {
+        for j in 0..16 {
+            let g = 3 * j as i32 + a as i32;
+            if g < 32 {
+                gi[a][j] = g;
+                gj[a][j] = j as i32;
+            } else {
+                gj[a][j] = 16 + (g - 32);
+            }
+        }
+    }
+    let mut si = [[0i32; 16]; 3];
+    let mut sj = [[0i32; 16]; 3];
+    for q in 0..3 {
+        for l in 0..16 {
+            let g = 16 * q + l;
+            let (j, a) = ((g / 3) as i32, g % 3);
+            si[q][l] = if a == 1 { 16 + j } else { j };
+            sj[q][l] = if a == 2 { 16 + j } else { l as i32 };
+        }
+    }
+    let ld = |v: &[i32; 16]| _mm512_loadu_si512(v.as_ptr() as *const _);
+    let (g1, g2) = (
+        [ld(&gi[0]), ld(&gi[1]), ld(&gi[2])],
+        [ld(&gj[0]), ld(&gj[1]), ld(&gj[2])],
+    );
+    let (s1, s2) = (
+        [ld(&si[0]), ld(&si[1]), ld(&si[2])],
+        [ld(&sj[0]), ld(&sj[1]), ld(&sj[2])],
+    );
+    let vs = _mm512_set1_ps(voxel_size);
+    let lim = _mm512_set1_ps(MAX_ABS_COORD as f32);
+    let (mut vlo, mut vhi) = (
+        [_mm512_set1_epi32(i32::MAX); 3],
+        [_mm512_set1_epi32(i32::MIN); 3],
+    );
+    let f = points.as_ptr() as *const f32;
+    let o = out.as_mut_ptr() as *mut i32;
+    let full = points.len() / 16 * 16;
+    let mut k = 0;
+    while k < full {
+        let v = [
+            _mm512_loadu_ps(f.add(3 * k)),
+            _mm512_loadu_ps(f.add(3 * k + 16)),
+            _mm512_loadu_ps(f.add(3 * k + 32)),
+        ];
+        let mut c = [_mm512_setzero_si512(); 3];
+        let mut bad = 0u16;
+        for a in 0..3 {
+            let x = _mm512_permutex2var_ps(_mm512_permutex2var_ps(v[0], g1[a], v[1]), g2[a], v[2]);
+            let fl = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(
+                _mm512_div_ps(x, vs),
+            );
+            // NaN or |v| > lim (unordered compares true for NaN).
+            bad |= _mm512_cmp_ps_mask::<_CMP_NLE_UQ>(_mm512_abs_ps(fl), lim);
+            c[a] = _mm512_cvttps_epi32(fl);
+        }
+        if bad != 0 {
+            break;
+        }
+        for a in 0..3 {
+            vlo[a] = _mm512_min_epi32(vlo[a], c[a]);
+            vhi[a] = _mm512_max_epi32(vhi[a], c[a]);
+        }
+        let (x, y, z) = (
+            _mm512_castsi512_ps(c[0]),
+            _mm512_castsi512_ps(c[1]),
+            _mm512_castsi512_ps(c[2]),
+        );
+        for q in 0..3 {
+            let w = _mm512_permutex2var_ps(_mm512_permutex2var_ps(x, s1[q], y), s2[q], z);
+            _mm512_storeu_ps(o.add(3 * k + 16 * q) as *mut f32, w);
+        }
+        k += 16;
+    }
+    for a in 0..3 {
+        lo[a] = lo[a].min(_mm512_reduce_min_epi32(vlo[a]));
+        hi[a] = hi[a].max(_mm512_reduce_max_epi32(vhi[a]));
+    }
+    k
+}
+
 fn count_unique(sorted: &[(u64, u32)]) -> usize {
     sorted.windows(2).filter(|w| w[0].0 != w[1].0).count() + usize::from(!sorted.is_empty())
 }
@@ -317,6 +433,43 @@ mod tests {
             a.coords()[a.inverse()[3000] as usize],
             [800000, -800000, 800000]
         );
+    }
+
+    /// Each point's voxel coordinate (every path) is the scalar `floor(p / s)`, on lengths
+    /// around the vector width, with negative zeros, exact multiples and bad points anywhere.
+    #[test]
+    fn point_coords_are_the_scalar_floor() {
+        let u = crate::golden::uniform(8, 3 * 1000);
+        let s = 0.005f32;
+        let mut pts: Vec<[f32; 3]> = u
+            .chunks_exact(3)
+            .map(|c| [0.3 * c[0] as f32, 0.2 * c[1] as f32, 0.1 * c[2] as f32])
+            .collect();
+        pts[5] = [-0.0, 0.0, -0.0];
+        pts[6] = [3.0 * s, -7.0 * s, 0.015];
+        pts[7] = [-1e-30, 1e-30, -s];
+        let floor = |p: &[f32; 3]| p.map(|v| (v / s).floor() as i32);
+        let mut v = Voxelizer::new(1000, 1000);
+        for n in [0usize, 1, 15, 16, 17, 33, 1000] {
+            v.voxelize(&pts[..n], s).unwrap();
+            let want: Vec<[i32; 3]> = pts[..n].iter().map(floor).collect();
+            assert_eq!(v.point_coords, want, "n={n}");
+            for (i, p) in pts[..n].iter().enumerate() {
+                assert_eq!(v.coords()[v.inverse()[i] as usize], floor(p));
+            }
+        }
+        for bad in [0usize, 3, 16, 17, 40, 999] {
+            for x in [f32::NAN, f32::INFINITY, 1e5] {
+                let mut p = pts.clone();
+                p[bad][bad % 3] = x;
+                p[bad.max(1) * 2 % 1000][1] = f32::NAN; // a later or earlier one
+                let first = bad.min(bad.max(1) * 2 % 1000);
+                assert_eq!(
+                    v.voxelize(&p, s),
+                    Err(VoxelError::OutOfRange { index: first })
+                );
+            }
+        }
     }
 
     #[test]
