@@ -273,6 +273,48 @@ impl Dense {
 mod tests {
     use super::*;
 
+    /// `Dense::composed` is the two layers applied one after the other (f32 to rounding; int8
+    /// when either layer is, to its quantisation step).
+    #[test]
+    fn composed_layer_is_the_two_layers_in_turn() {
+        let (rows, cin, mid, cout) = (37, 19, 45, 3);
+        let u = |seed, n| -> Vec<f32> {
+            crate::golden::uniform(seed, n)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
+        };
+        let x = u(1, rows * cin);
+        let (w1, b1, w2, b2) = (u(2, cin * mid), u(3, mid), u(4, mid * cout), u(5, cout));
+        let (l1, l2) = (
+            Dense::new(cin, mid, &Weights::F32(w1.clone()), b1.clone()),
+            Dense::new(mid, cout, &Weights::F32(w2.clone()), b2.clone()),
+        );
+        let (mut h, mut want) = (vec![0f32; rows * mid], vec![0f32; rows * cout]);
+        l1.forward(&x, rows, &mut h, false);
+        l2.forward(&h, rows, &mut want, false);
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let (q, s) = crate::model_format::quantize_per_channel(&w2, cout);
+        let cases = [
+            (Weights::F32(w2.clone()), 1e-6, false),
+            (Weights::I8 { q, scale: s }, 0.05, true),
+        ];
+        for (w2q, tol, int8) in cases {
+            let c = Dense::composed((&Weights::F32(w1.clone()), &b1, cin), (&w2q, &b2, cout));
+            assert_eq!((c.cin(), c.cout(), c.w.is_quantized()), (cin, cout, int8));
+            let mut got = vec![0f32; rows * cout];
+            c.forward(&x, rows, &mut got, false);
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= tol * scale,
+                "int8 {int8}: error {err} vs largest {scale}"
+            );
+        }
+    }
+
     /// A layer split over two threads (bias added per task) gives the one-thread result bit
     /// for bit, f32 and int8, dense and gathered rows.
     #[test]
