@@ -21,6 +21,9 @@ pub(crate) fn mask16(cols: usize) -> __mmask16 {
     }
 }
 
+/// `k` steps ahead at which [`f32_tile`] prefetches its weight panel (4 to 32 measured alike).
+const PF_K: usize = 8;
+
 #[inline]
 #[target_feature(enable = "avx512f")]
 unsafe fn f32_tile<const MR: usize, const NV: usize>(
@@ -37,6 +40,13 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
         let mut bv = [_mm512_setzero_ps(); NV];
         for v in 0..NV {
             bv[v] = _mm512_loadu_ps(bp.add(16 * v));
+        }
+        // The panel row PF_K steps ahead into L1 (past the end: the next panel's start, which
+        // follows in memory). The panel streams from L2 for every row block and the hardware
+        // prefetcher alone leaves its loads waiting (tile probe, K = 192, panels in L2: 156 ->
+        // 170 GFLOP/s). A hint: never faults, results unchanged.
+        for v in 0..NV {
+            _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(16 * (NV * PF_K + v)) as *const i8);
         }
         for r in 0..MR {
             let av = _mm512_set1_ps(*a[r].add(p));
