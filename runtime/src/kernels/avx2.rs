@@ -44,6 +44,9 @@ unsafe fn store8(cp: *mut f32, cols: usize, out: __m256, accumulate: bool) {
     }
 }
 
+/// `k` steps ahead at which [`f32_tile`] prefetches its weight panel.
+const PF_K: usize = 8;
+
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn f32_tile<const MR: usize, const NV: usize>(
@@ -61,6 +64,8 @@ unsafe fn f32_tile<const MR: usize, const NV: usize>(
         for v in 0..NV {
             bv[v] = _mm256_loadu_ps(bp.add(8 * v));
         }
+        // The weight panel PF_K steps ahead into L1, as in the AVX-512 tile (a hint).
+        _mm_prefetch::<_MM_HINT_T0>(bp.wrapping_add(8 * NV * PF_K) as *const i8);
         for r in 0..MR {
             let av = _mm256_broadcast_ss(&*a[r].add(p));
             for v in 0..NV {
