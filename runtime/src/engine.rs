@@ -79,7 +79,7 @@ pub enum DetectError {
 }
 
 /// Voxels per chunk of the graspable logits.
-const FINAL_CHUNK: usize = 256;
+const LOGITS_CHUNK: usize = 256;
 
 /// Stages timed on every frame, in order.
 pub const STAGES: [&str; 9] = [
@@ -145,9 +145,9 @@ pub struct Engine {
     candidates: Vec<u32>,
     seeds: Seeds,
     seed_xyz: Vec<[f32; 3]>,
-    /// Input-order voxel rows of one `final_rows` call (a chunk of voxels, or the seeds').
+    /// Input-order voxel rows of one trunk-rows call (a chunk of voxels, or the seeds').
     rows: Vec<u32>,
-    /// Graspable logits of one chunk of voxels (`FINAL_CHUNK × 3`).
+    /// Graspable logits of one chunk of voxels (`LOGITS_CHUNK × GRASPABLE_LOGITS`).
     logits_chunk: Vec<f32>,
     /// The backbone's final 1×1 layer composed with the graspable head: both are linear with
     /// nothing between, so every voxel's logits come straight from the trunk features at
@@ -201,8 +201,8 @@ impl Engine {
             candidates: Vec::with_capacity(n),
             seeds: Seeds::new(),
             seed_xyz: Vec::with_capacity(m),
-            rows: Vec::with_capacity(FINAL_CHUNK.max(m)),
-            logits_chunk: vec![0.0; FINAL_CHUNK * GRASPABLE_LOGITS],
+            rows: Vec::with_capacity(LOGITS_CHUNK.max(m)),
+            logits_chunk: vec![0.0; LOGITS_CHUNK * GRASPABLE_LOGITS],
             graspable_trunk,
             keep: false,
             grasps: vec![Grasp::default(); m],
@@ -343,8 +343,8 @@ impl Engine {
         lap(&mut self.timings, 2);
 
         // Graspable logits per voxel (the points of a voxel share them), in chunks of voxels.
-        for v0 in (0..nvox).step_by(FINAL_CHUNK) {
-            let n = FINAL_CHUNK.min(nvox - v0);
+        for v0 in (0..nvox).step_by(LOGITS_CHUNK) {
+            let n = LOGITS_CHUNK.min(nvox - v0);
             self.rows.clear();
             self.rows.extend(v0 as u32..(v0 + n) as u32);
             let out = &mut self.logits_chunk[..n * GRASPABLE_LOGITS];
