@@ -273,17 +273,19 @@ impl Dense {
 mod tests {
     use super::*;
 
+    /// `n` golden-uniform values from `seed`, as f32.
+    fn u(seed: u64, n: usize) -> Vec<f32> {
+        crate::golden::uniform(seed, n)
+            .into_iter()
+            .map(|v| v as f32)
+            .collect()
+    }
+
     /// `Dense::composed` is the two layers applied one after the other (f32 to rounding; int8
     /// when either layer is, to its quantisation step).
     #[test]
     fn composed_layer_is_the_two_layers_in_turn() {
         let (rows, cin, mid, cout) = (37, 19, 45, 3);
-        let u = |seed, n| -> Vec<f32> {
-            crate::golden::uniform(seed, n)
-                .into_iter()
-                .map(|v| v as f32)
-                .collect()
-        };
         let x = u(1, rows * cin);
         let (w1, b1, w2, b2) = (u(2, cin * mid), u(3, mid), u(4, mid * cout), u(5, cout));
         let (l1, l2) = (
@@ -320,12 +322,6 @@ mod tests {
     #[test]
     fn dense_on_two_threads_equals_one_thread() {
         let (rows, cin, cout) = (1001, 67, 131);
-        let u = |seed, n| -> Vec<f32> {
-            crate::golden::uniform(seed, n)
-                .into_iter()
-                .map(|v| v as f32)
-                .collect()
-        };
         let x = u(1, rows * cin);
         let w = u(2, cin * cout);
         let q = Weights::I8 {
