@@ -32,7 +32,7 @@ use crate::cylinder::Cylinder;
 use crate::kernels::pool::SharedMut;
 use crate::kernels::Weights;
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
-use crate::nn::{dequantized, Dense};
+use crate::nn::Dense;
 use crate::views;
 
 /// Why a head run was refused.
@@ -87,9 +87,9 @@ pub struct Heads {
     pub graspable: Dense,
     pub view_conv1: Dense,
     pub view_conv2: Dense,
-    /// `cy_group.mlps.layer0` split: rows 0..3 (local xyz, no bias; f32 `[3, g0]`, three
-    /// multiply-adds per output in [`group0_rows`]) and rows 3.. (feature, bias).
-    pub group0_xyz: Vec<f32>,
+    /// `cy_group.mlps.layer0` split: rows 0..3 (local xyz, no bias; three multiply-adds per
+    /// output in [`group0_rows`]) and rows 3.. (feature, bias).
+    pub group0_xyz: XyzWeights,
     pub group0_feat: Dense,
     pub group1: Dense,
     pub attn16: Attention,
@@ -133,7 +133,7 @@ impl Heads {
             graspable: load_dense(cfg, src, GRASPABLE_LAYER)?,
             view_conv1: load_dense(cfg, src, "view.conv1")?,
             view_conv2: load_dense(cfg, src, "view.conv2")?,
-            group0_xyz: dequantized(&w_xyz, g0),
+            group0_xyz: XyzWeights::new(&w_xyz),
             group0_feat: Dense::new(f, g0, &w_feat, b0),
             group1: load_dense(cfg, src, "cy_group.mlps.layer1")?,
             attn16: Attention::load(cfg, src, "cy_group.local_interaction_module")?,
@@ -534,12 +534,35 @@ impl Heads {
     }
 }
 
-/// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
-/// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
-/// `h_r = relu(local_r · Wxyz + fproj[idx_r])` for every sample row `r` (`Wxyz` `[3, g0]`): a
-/// three-deep product is all overhead as a GEMM, so it runs as three multiply-adds per output
-/// (no FMA: the same bits on every path), fused with the gathered feature part and the ReLU.
-fn group0_rows(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+/// The xyz rows `[3, g0]` of the grouping MLP's layer 0, as the model stores them.
+#[derive(Debug, Clone)]
+pub enum XyzWeights {
+    F32(Vec<f32>),
+    /// int8 weights (widened) and their per-column scales.
+    I8 {
+        q: Vec<i32>,
+        scale: Vec<f32>,
+    },
+}
+
+impl XyzWeights {
+    fn new(w: &Weights) -> Self {
+        match w {
+            Weights::F32(v) => XyzWeights::F32(v.clone()),
+            Weights::I8 { q, scale } => XyzWeights::I8 {
+                q: q.iter().map(|&v| v as i32).collect(),
+                scale: scale.clone(),
+            },
+        }
+    }
+}
+
+/// `h_r = relu(local_r · Wxyz + fproj[idx_r])` for every sample row `r`: a three-deep product
+/// is all overhead as a GEMM, so it runs as three multiply-adds per output, fused with the
+/// gathered feature part and the ReLU. f32 weights: plain multiplies and adds (no FMA: the same
+/// bits on every path); int8: exactly the int8 kernels' arithmetic (the row quantised with its
+/// own scale, an integer dot, `d · (sa · s)`), so int8 results are those of the GEMM.
+fn group0_rows(w: &XyzWeights, local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
@@ -556,34 +579,80 @@ fn group0_rows(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mu
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn group0_avx512(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+unsafe fn group0_avx512(
+    w: &XyzWeights,
+    local: &[f32],
+    idx: &[u32],
+    fproj: &[f32],
+    hidden: &mut [f32],
+) {
     group0_body(w, local, idx, fproj, hidden)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn group0_avx2(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+unsafe fn group0_avx2(
+    w: &XyzWeights,
+    local: &[f32],
+    idx: &[u32],
+    fproj: &[f32],
+    hidden: &mut [f32],
+) {
     group0_body(w, local, idx, fproj, hidden)
 }
 
 #[inline(always)]
-fn group0_body(w: &[f32], local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
-    let g0 = w.len() / 3;
-    let (w0, rest) = w.split_at(g0);
-    let (w1, w2) = rest.split_at(g0);
+fn group0_body(w: &XyzWeights, local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
+    let g0 = match w {
+        XyzWeights::F32(v) => v.len() / 3,
+        XyzWeights::I8 { scale, .. } => scale.len(),
+    };
     let rows = hidden
         .chunks_exact_mut(g0)
         .zip(local.chunks_exact(3))
         .zip(idx);
-    for ((h, l), &k) in rows {
-        let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
-        let (l0, l1, l2) = (l[0], l[1], l[2]);
-        for ((((hv, &a), &b), &c), &f) in h.iter_mut().zip(w0).zip(w1).zip(w2).zip(fp) {
-            *hv = (l0 * a + l1 * b + l2 * c + f).max(0.0);
+    match w {
+        XyzWeights::F32(v) => {
+            let (w0, w1, w2) = (&v[..g0], &v[g0..2 * g0], &v[2 * g0..3 * g0]);
+            for ((h, l), &k) in rows {
+                let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
+                let (l0, l1, l2) = (l[0], l[1], l[2]);
+                for ((((hv, &a), &b), &c), &f) in h.iter_mut().zip(w0).zip(w1).zip(w2).zip(fp) {
+                    *hv = (l0 * a + l1 * b + l2 * c + f).max(0.0);
+                }
+            }
+        }
+        XyzWeights::I8 { q, scale } => {
+            let (q0, q1, q2) = (&q[..g0], &q[g0..2 * g0], &q[2 * g0..3 * g0]);
+            for ((h, l), &k) in rows {
+                let fp = &fproj[k as usize * g0..(k as usize + 1) * g0];
+                // The row's scale and its inverse as the int8 GEMM computes them.
+                let m = crate::kernels::int8::absmax(l);
+                let (sa, inv) = if m > 0.0 && m.is_finite() {
+                    (m / 127.0, 127.0 / m)
+                } else {
+                    (0.0, 0.0)
+                };
+                let mut qx = [0u8; 3];
+                crate::kernels::int8::quantize(l, inv, 0, &mut qx);
+                let [a, b, c] = qx.map(|v| v as i8 as i32);
+                for ((((hv, (&w0, &s)), &w1), &w2), &f) in h
+                    .iter_mut()
+                    .zip(q0.iter().zip(scale))
+                    .zip(q1)
+                    .zip(q2)
+                    .zip(fp)
+                {
+                    let d = a * w0 + b * w1 + c * w2;
+                    *hv = (d as f32 * (sa * s) + f).max(0.0);
+                }
+            }
         }
     }
 }
 
+/// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
+/// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
 pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     let tasks = (crate::kernels::threads() * 2).min(rows / 16);
     if tasks < 2 || rows * width < 1 << 15 {
@@ -1035,6 +1104,55 @@ mod tests {
                     .collect::<Vec<_>>()
             })
             .collect()
+    }
+
+    /// The fused xyz part of grouping layer 0 gives, for int8 weights, exactly the int8 GEMM's
+    /// bits (then the gathered feature part and the ReLU), on every kernel path; f32 within
+    /// rounding of it.
+    #[test]
+    fn group0_rows_match_the_gemm() {
+        let (rows, g0, seeds) = (53, 37, 7);
+        let v = |seed, n| -> Vec<f32> {
+            crate::golden::uniform(seed, n)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
+        };
+        let mut local = v(1, rows * 3);
+        local[3..6].fill(0.0); // an all-zero row: scale 0
+        let fproj = v(2, seeds * g0);
+        let idx: Vec<u32> = (0..rows as u32).map(|r| (r * 5) % seeds as u32).collect();
+        let w = v(3, 3 * g0);
+        let (q, scale) = crate::model_format::quantize_per_channel(&w, g0);
+        for weights in [Weights::F32(w.clone()), Weights::I8 { q, scale }] {
+            let int8 = matches!(weights, Weights::I8 { .. });
+            let mut got = vec![f32::NAN; rows * g0];
+            group0_rows(&XyzWeights::new(&weights), &local, &idx, &fproj, &mut got);
+            for path in crate::kernels::Path::ALL {
+                if !path.supported() {
+                    continue;
+                }
+                let m = crate::kernels::PackedMatrix::from_weights_on(path, 3, g0, &weights);
+                let mut want = vec![0f32; rows * g0];
+                m.matmul(&local, rows, &mut want, false);
+                for (r, h) in want.chunks_exact_mut(g0).enumerate() {
+                    let k = idx[r] as usize;
+                    for (hv, &f) in h.iter_mut().zip(&fproj[k * g0..(k + 1) * g0]) {
+                        *hv = (*hv + f).max(0.0);
+                    }
+                }
+                if int8 {
+                    let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got), bits(&want), "{path:?}");
+                } else {
+                    let err = got
+                        .iter()
+                        .zip(&want)
+                        .fold(0f32, |e, (a, b)| e.max((a - b).abs()));
+                    assert!(err < 1e-5, "{path:?}: {err}");
+                }
+            }
+        }
     }
 
     /// The folded attention (two products) against the module as written (four), in f64 on
