@@ -10,7 +10,6 @@ use crate::engine::{Capacities, DetectOptions, Engine};
 use crate::grasp::Grasp;
 use crate::heads::argmax;
 use crate::kernel_map::KernelMap;
-use crate::kernels::Weights;
 use crate::model_format::{
     self, layer_spec, layers, ArchConfig, FormatError, LayerSpec, Model, Quantization, WeightSource,
 };
@@ -230,26 +229,7 @@ pub fn f32_layer(
 ) -> Result<model_format::LayerWeights, FormatError> {
     let mut src = model;
     let (w, b) = src.layer(spec)?;
-    let w = match w {
-        Weights::F32(v) => v,
-        Weights::I8 { q, scale } => {
-            let cout = spec.cout.max(1);
-            let per_offset = scale.len() != cout;
-            let block = spec.cin * cout;
-            q.iter()
-                .enumerate()
-                .map(|(i, &v)| {
-                    let o = i % cout;
-                    let s = if per_offset {
-                        scale[(i / block) * cout + o]
-                    } else {
-                        scale[o]
-                    };
-                    v as f32 * s
-                })
-                .collect()
-        }
-    };
+    let w = crate::nn::dequantized(&w, spec.cout);
     Ok((w, b))
 }
 

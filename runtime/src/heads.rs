@@ -557,48 +557,19 @@ impl XyzWeights {
     }
 }
 
-/// `h_r = relu(local_r · Wxyz + fproj[idx_r])` for every sample row `r`: a three-deep product
-/// is all overhead as a GEMM, so it runs as three multiply-adds per output, fused with the
-/// gathered feature part and the ReLU. f32 weights: plain multiplies and adds (no FMA: the same
-/// bits on every path); int8: exactly the int8 kernels' arithmetic (the row quantised with its
-/// own scale, an integer dot, `d · (sa · s)`), so int8 results are those of the GEMM.
-fn group0_rows(w: &XyzWeights, local: &[f32], idx: &[u32], fproj: &[f32], hidden: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { group0_avx512(w, local, idx, fproj, hidden) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { group0_avx2(w, local, idx, fproj, hidden) };
-        }
-    }
-    group0_body(w, local, idx, fproj, hidden)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn group0_avx512(
-    w: &XyzWeights,
-    local: &[f32],
-    idx: &[u32],
-    fproj: &[f32],
-    hidden: &mut [f32],
-) {
-    group0_body(w, local, idx, fproj, hidden)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn group0_avx2(
-    w: &XyzWeights,
-    local: &[f32],
-    idx: &[u32],
-    fproj: &[f32],
-    hidden: &mut [f32],
-) {
-    group0_body(w, local, idx, fproj, hidden)
+widest_vectors! {
+    /// `h_r = relu(local_r · Wxyz + fproj[idx_r])` for every sample row `r`: a three-deep product
+    /// is all overhead as a GEMM, so it runs as three multiply-adds per output, fused with the
+    /// gathered feature part and the ReLU. f32 weights: plain multiplies and adds (no FMA: the same
+    /// bits on every path); int8: exactly the int8 kernels' arithmetic (the row quantised with its
+    /// own scale, an integer dot, `d · (sa · s)`), so int8 results are those of the GEMM.
+    fn group0_rows(
+        w: &XyzWeights,
+        local: &[f32],
+        idx: &[u32],
+        fproj: &[f32],
+        hidden: &mut [f32],
+    ) = group0_body;
 }
 
 #[inline(always)]

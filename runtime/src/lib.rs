@@ -4,6 +4,38 @@
 //! the geometry (voxels, kernel maps, views, cylinder grouping, gripper), the grasp record,
 //! the kernels and the preallocated [`engine::Engine`].
 
+/// `fn $name(args) -> ret` running `$body` (an `#[inline(always)]` function of the same
+/// arguments) compiled for AVX-512F or AVX2 when the CPU has them, else for the baseline
+/// target: one source, vectorised for the widest vectors present, chosen at run time. The body
+/// must give the same bits on every path (no FMA contraction happens in Rust).
+macro_rules! widest_vectors {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? = $body:path;) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature.
+                    return unsafe { avx512($($a),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has the feature.
+                    return unsafe { avx2($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
 pub mod attention;
 pub mod backbone;
 pub mod bench;

@@ -125,35 +125,12 @@ pub fn relu(x: &mut [f32]) {
     x.iter_mut().for_each(|v| *v = v.max(0.0));
 }
 
-/// LayerNorm over the last dimension `d` of each row, in place (eps 1e-5, like PyTorch). The
-/// row sums run in 8 interleaved partial sums (vectorised, on AVX-512/AVX2 where present, no
-/// FMA), so every path gives the same bits; against a serial sum the difference is f32
-/// rounding.
-pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { layer_norm_avx512(x, d, gamma, beta) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { layer_norm_avx2(x, d, gamma, beta) };
-        }
-    }
-    layer_norm_body(x, d, gamma, beta)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn layer_norm_avx512(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
-    layer_norm_body(x, d, gamma, beta)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn layer_norm_avx2(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) {
-    layer_norm_body(x, d, gamma, beta)
+widest_vectors! {
+    /// LayerNorm over the last dimension `d` of each row, in place (eps 1e-5, like PyTorch). The
+    /// row sums run in 8 interleaved partial sums (vectorised, on AVX-512/AVX2 where present, no
+    /// FMA), so every path gives the same bits; against a serial sum the difference is f32
+    /// rounding.
+    pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) = layer_norm_body;
 }
 
 /// `Σ f(v)` over `row` in 8 interleaved partial sums, then the tail.
@@ -209,15 +186,20 @@ pub fn fold_batch_norm(
         .collect()
 }
 
-/// A `[cin, cout]` weight as f32 (`w = q · s` for int8).
+/// A weight whose last dimension is `cout` as f32 (`w = q · s` for int8): a `[cin, cout]` matrix,
+/// or `[kvol, cin, cout]` with scales `[cout]` shared by every offset or `[kvol, cout]`.
 pub fn dequantized(w: &Weights, cout: usize) -> Vec<f32> {
     match w {
         Weights::F32(v) => v.clone(),
-        Weights::I8 { q, scale } => q
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| v as f32 * scale[i % cout])
-            .collect(),
+        Weights::I8 { q, scale } => {
+            let cout = cout.max(1);
+            // Weights per scale row: the whole tensor, or one offset's `[cin, cout]`.
+            let block = q.len() / (scale.len() / cout).max(1);
+            q.iter()
+                .enumerate()
+                .map(|(i, &v)| v as f32 * scale[i / block.max(1) * cout + i % cout])
+                .collect()
+        }
     }
 }
 
@@ -279,6 +261,29 @@ mod tests {
             .into_iter()
             .map(|v| v as f32)
             .collect()
+    }
+
+    /// int8 weights dequantise with per-column scales, shared or one row per offset.
+    #[test]
+    fn dequantized_reads_shared_and_per_offset_scales() {
+        let q = vec![1i8, -2, 3, 4, 5, -6, 7, 8];
+        let shared = Weights::I8 {
+            q: q.clone(),
+            scale: vec![0.5, 2.0],
+        };
+        assert_eq!(
+            dequantized(&shared, 2),
+            [0.5, -4.0, 1.5, 8.0, 2.5, -12.0, 3.5, 16.0]
+        );
+        // [kvol 2, cin 2, cout 2] with [kvol, cout] scales.
+        let per_offset = Weights::I8 {
+            q,
+            scale: vec![0.5, 2.0, 1.0, 0.25],
+        };
+        assert_eq!(
+            dequantized(&per_offset, 2),
+            [0.5, -4.0, 1.5, 8.0, 5.0, -1.5, 7.0, 2.0]
+        );
     }
 
     /// `Dense::composed` is the two layers applied one after the other (f32 to rounding; int8
