@@ -1,14 +1,20 @@
 #!/usr/bin/env python3
-"""Side-by-side `runtime bench` rounds: every model x kernel path x thread count, in rotating
+r"""Side-by-side `runtime bench` rounds: every model x kernel path x thread count, in rotating
 order, then one Markdown table of the per-round p50/p99, peak RSS and allocations.
 
     python3 benches/latency.py --runtime target/release/runtime --data ../shared/data/graspnet_example \
         --model models/edge-init.int8.safetensors --model /tmp/paper-int8.safetensors \
-        --model /tmp/paper-f32.safetensors --kernels amx,avx512 --threads 1,2 --rounds 3 --frames 15
+        --model /tmp/paper-f32.safetensors --kernels amx,avx512 --threads 1,2 --rounds 3
 
 f32 models run on the AVX-512 f32 kernel whatever the int8 path, so they are run once per
-thread count. Every run's JSON goes to --out (one line each) for later reading.
+thread count. Every run's JSON goes to --out (one line each, with every frame's wall and CPU
+time) for later reading.
+
+Each run measures 100 frames by default: the bench's p99 is nearest-rank, so with fewer than 100
+frames it is the slowest frame. One unrecorded run comes first (--warmup-runs), because the first
+process after an idle spell on a virtual machine runs slower than the rest.
 """
+import statistics
 import argparse
 import json
 import os
@@ -37,7 +43,8 @@ def main():
     p.add_argument("--kernels", default="amx,avx512")
     p.add_argument("--threads", default="1,2")
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=15)
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--warmup-runs", type=int, default=1, help="unrecorded runs of the first config")
     p.add_argument("--out", default="latency.jsonl")
     args = p.parse_args()
     configs = []
@@ -49,6 +56,8 @@ def main():
             for t in args.threads.split(","):
                 configs.append((m, k, int(t)))
     runs = {c: [] for c in configs}
+    for _ in range(args.warmup_runs):
+        bench(args, *configs[0])
     with open(args.out, "w") as f:
         for r in range(args.rounds):
             for c in configs[r % len(configs):] + configs[:r % len(configs)]:
@@ -58,15 +67,16 @@ def main():
                 f.write(json.dumps(d) + "\n")
                 print(f"round {r + 1}: {os.path.basename(c[0])} {d['kernel_path']} {c[2]}t "
                       f"p50 {d['total_ms']['p50']:.1f} ms (load {d['loadavg'][0]:.2f})", file=sys.stderr)
-    print("| model | kernels | threads | p50 ms, per round | p99 ms, per round | p99/p50, max | "
-          "peak RSS MB | limit MB | allocations/frame | load (1 min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| model | kernels | threads | p50 ms, per round | p50 median | p99/p50, per round | "
+          "rounds p99 ≤ 1.3×p50 | peak RSS MB | limit MB | allocations/frame | load (1 min) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for (m, _, t), ds in runs.items():
-        print("| %s | %s | %d | %s | %s | %.2f | %.1f | %.1f | %d | %s |" % (
+        print("| %s | %s | %d | %s | %.1f | %s | %d / %d | %.1f | %.1f | %d | %s |" % (
             os.path.basename(m), ds[0]["kernel_path"], t,
             " / ".join("%.1f" % d["total_ms"]["p50"] for d in ds),
-            " / ".join("%.1f" % d["total_ms"]["p99"] for d in ds),
-            max(d["p99_over_p50"] for d in ds),
+            statistics.median(d["total_ms"]["p50"] for d in ds),
+            " / ".join("%.2f" % d["p99_over_p50"] for d in ds),
+            sum(d["p99_over_p50"] <= 1.3 for d in ds), len(ds),
             max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
             max(d["allocations_per_frame"] for d in ds),
             " ".join("%.2f" % d["loadavg"][0] for d in ds)))

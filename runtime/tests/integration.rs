@@ -2045,6 +2045,13 @@ mod bench {
             let total = &v["total_ms"];
             assert!(finite(total, "p50") > 0.0);
             assert!(finite(&v, "p99_over_p50") >= 1.0);
+            // Every measured frame in order: the wall time, and the process's CPU time.
+            let wall = v["frame_ms"].as_array().unwrap();
+            let cpu = v["frame_cpu_ms"].as_array().unwrap();
+            assert_eq!((wall.len(), cpu.len()), (4, 4));
+            let max = wall.iter().map(|x| x.as_f64().unwrap()).fold(0.0, f64::max);
+            assert_eq!(max, finite(total, "max"));
+            assert!(cpu.iter().all(|x| x.as_f64().is_some_and(|c| c > 0.0)));
             assert!(finite(&v, "gflop_per_frame") > 0.0);
             assert!(finite(&v, "gflops_achieved") > 0.0);
             assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);

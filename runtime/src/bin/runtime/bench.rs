@@ -285,9 +285,16 @@ pub fn run(a: Args) -> Result<()> {
     }
     names.push("total".into());
     let mut samples: Vec<Vec<f64>> = names.iter().map(|_| Vec::with_capacity(a.frames)).collect();
+    // Each frame's wall time and the process's CPU time (all threads) in frame order, so that a
+    // slow frame can be told apart from a descheduled one (on one thread, wall − CPU is the time
+    // the process waited for a CPU; a VM's stolen time shows up as CPU time, though).
+    let mut series: [Vec<f64>; 2] = [Vec::with_capacity(a.frames), Vec::with_capacity(a.frames)];
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
 
-    let mut one = |engine: &mut Engine, record: Option<&mut Vec<Vec<f64>>>| -> Result<()> {
+    let mut one = |engine: &mut Engine,
+                   record: Option<(&mut Vec<Vec<f64>>, &mut [Vec<f64>; 2])>|
+     -> Result<()> {
+        let cpu0 = econgrasp_runtime::cpu_time::process_ns();
         let t0 = Instant::now();
         // The conversion on the stages' clock (thread CPU time under ECONGRASP_BENCH_CLOCK=cpu),
         // the total always on the wall clock.
@@ -304,7 +311,14 @@ pub fn run(a: Args) -> Result<()> {
             }
         }
         let total = t0.elapsed();
-        let Some(rec) = record else { return Ok(()) };
+        let cpu = econgrasp_runtime::cpu_time::process_ns()
+            .zip(cpu0)
+            .map_or(f64::NAN, |(c1, c0)| (c1 - c0) as f64 / 1e6);
+        let Some((rec, series)) = record else {
+            return Ok(());
+        };
+        series[0].push(ms(total));
+        series[1].push(cpu);
         let st = engine.stats();
         let mut i = 0;
         let mut put = |v: f64| {
@@ -339,7 +353,7 @@ pub fn run(a: Args) -> Result<()> {
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     for _ in 0..a.frames {
-        one(&mut engine, Some(&mut samples))?;
+        one(&mut engine, Some((&mut samples, &mut series)))?;
     }
     COUNTING.store(false, Ordering::SeqCst);
     let n_alloc = allocs();
@@ -394,6 +408,8 @@ pub fn run(a: Args) -> Result<()> {
             "stages": stages,
             "total_ms": total,
             "p99_over_p50": ratio,
+            "frame_ms": series[0],
+            "frame_cpu_ms": series[1],
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
