@@ -231,6 +231,17 @@ fn loadavg() -> Option<[f64; 3]> {
     v.try_into().ok()
 }
 
+/// The measured frames' samples, preallocated.
+struct Record {
+    /// Per stage (the bench's stage names, total last), in frame order until summarised.
+    stages: Vec<Vec<f64>>,
+    /// Each frame's wall time, and the process's CPU time (all threads), in frame order: on
+    /// one thread, wall − CPU is the time the process waited for a CPU (a VM's stolen time
+    /// shows up as CPU time, though).
+    wall: Vec<f64>,
+    cpu: Vec<f64>,
+}
+
 pub fn run(a: Args) -> Result<()> {
     if a.frames == 0 {
         bail!("--frames must be at least 1");
@@ -284,16 +295,14 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     names.push("total".into());
-    let mut samples: Vec<Vec<f64>> = names.iter().map(|_| Vec::with_capacity(a.frames)).collect();
-    // Each frame's wall time and the process's CPU time (all threads) in frame order, so that a
-    // slow frame can be told apart from a descheduled one (on one thread, wall − CPU is the time
-    // the process waited for a CPU; a VM's stolen time shows up as CPU time, though).
-    let mut series: [Vec<f64>; 2] = [Vec::with_capacity(a.frames), Vec::with_capacity(a.frames)];
+    let mut rec = Record {
+        stages: names.iter().map(|_| Vec::with_capacity(a.frames)).collect(),
+        wall: Vec::with_capacity(a.frames),
+        cpu: Vec::with_capacity(a.frames),
+    };
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
 
-    let mut one = |engine: &mut Engine,
-                   record: Option<(&mut Vec<Vec<f64>>, &mut [Vec<f64>; 2])>|
-     -> Result<()> {
+    let mut one = |engine: &mut Engine, record: Option<&mut Record>| -> Result<()> {
         let cpu0 = econgrasp_runtime::cpu_time::process_ns();
         let t0 = Instant::now();
         // The conversion on the stages' clock (thread CPU time under ECONGRASP_BENCH_CLOCK=cpu),
@@ -314,11 +323,10 @@ pub fn run(a: Args) -> Result<()> {
         let cpu = econgrasp_runtime::cpu_time::process_ns()
             .zip(cpu0)
             .map_or(f64::NAN, |(c1, c0)| (c1 - c0) as f64 / 1e6);
-        let Some((rec, series)) = record else {
-            return Ok(());
-        };
-        series[0].push(ms(total));
-        series[1].push(cpu);
+        let Some(rec) = record else { return Ok(()) };
+        rec.wall.push(ms(total));
+        rec.cpu.push(cpu);
+        let rec = &mut rec.stages;
         let st = engine.stats();
         let mut i = 0;
         let mut put = |v: f64| {
@@ -353,14 +361,14 @@ pub fn run(a: Args) -> Result<()> {
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     for _ in 0..a.frames {
-        one(&mut engine, Some((&mut samples, &mut series)))?;
+        one(&mut engine, Some(&mut rec))?;
     }
     COUNTING.store(false, Ordering::SeqCst);
     let n_alloc = allocs();
 
     let stats = engine.stats();
     let flops = bench::frame_flops(&engine);
-    let summaries: Vec<Summary> = samples.iter_mut().map(|s| Summary::of(s)).collect();
+    let summaries: Vec<Summary> = rec.stages.iter_mut().map(|s| Summary::of(s)).collect();
     let total = *summaries.last().expect("total is always recorded");
     let gflop = flops.total as f64 / 1e9;
     let gflops = if total.p50 > 0.0 {
@@ -408,8 +416,8 @@ pub fn run(a: Args) -> Result<()> {
             "stages": stages,
             "total_ms": total,
             "p99_over_p50": ratio,
-            "frame_ms": series[0],
-            "frame_cpu_ms": series[1],
+            "frame_ms": rec.wall,
+            "frame_cpu_ms": rec.cpu,
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
