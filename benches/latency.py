@@ -46,6 +46,7 @@ def main():
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--warmup-runs", type=int, default=1, help="unrecorded runs of the first config")
     p.add_argument("--out", default="latency.jsonl")
+    p.add_argument("--svg", help="also draw every run's frame times (wall and CPU) into this SVG file")
     args = p.parse_args()
     configs = []
     for m in args.model:
@@ -80,6 +81,45 @@ def main():
             max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
             max(d["allocations_per_frame"] for d in ds),
             " ".join("%.2f" % d["loadavg"][0] for d in ds)))
+    if args.svg:
+        with open(args.svg, "w") as f:
+            f.write(frames_svg(runs))
+
+
+def frames_svg(runs):
+    """One panel per configuration: each round's frame times in order (wall solid, the process's
+    CPU time per thread dashed), on a shared millisecond axis per panel, with the p50 target
+    ratio line at 1.3 × the median p50. Plain SVG, so no plotting library is needed."""
+    w, h, pad = 900, 170, 40
+    colours = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"]
+    panels = []
+    for n, ((m, _, t), ds) in enumerate(runs.items()):
+        y0 = n * (h + pad) + pad
+        frames = max(len(d["frame_ms"]) for d in ds)
+        med = statistics.median(d["total_ms"]["p50"] for d in ds)
+        top = max(max(d["frame_ms"]) for d in ds) * 1.05
+        x = lambda i: 60 + i * (w - 80) / max(frames - 1, 1)
+        y = lambda v: y0 + h - v / top * h
+        parts = [f'<text x="60" y="{y0 - 8}" font-size="13">{os.path.basename(m)} · '
+                 f'{ds[0]["kernel_path"]} · {t} thread(s) · median p50 {med:.1f} ms · '
+                 f'dashed: CPU time / threads</text>',
+                 f'<rect x="60" y="{y0}" width="{w - 80}" height="{h}" fill="none" stroke="#999"/>']
+        for v in (med, 1.3 * med):
+            parts.append(f'<line x1="60" x2="{w - 20}" y1="{y(v):.1f}" y2="{y(v):.1f}" '
+                         f'stroke="#555" stroke-dasharray="2,3"/><text x="8" y="{y(v) + 4:.1f}" '
+                         f'font-size="11">{v:.0f} ms</text>')
+        for r, d in enumerate(ds):
+            c = colours[r % len(colours)]
+            wall = " ".join(f"{x(i):.1f},{y(v):.1f}" for i, v in enumerate(d["frame_ms"]))
+            cpu = " ".join(f"{x(i):.1f},{y(v / t):.1f}" for i, v in enumerate(d["frame_cpu_ms"]))
+            parts.append(f'<polyline points="{wall}" fill="none" stroke="{c}" stroke-width="1"/>')
+            parts.append(f'<polyline points="{cpu}" fill="none" stroke="{c}" stroke-width="1" '
+                         f'stroke-dasharray="3,2" opacity="0.6"/>')
+        panels.append("\n".join(parts))
+    total = len(runs) * (h + pad) + pad
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{total}" '
+            f'font-family="sans-serif"><rect width="100%" height="100%" fill="white"/>\n'
+            + "\n".join(panels) + "\n</svg>\n")
 
 
 if __name__ == "__main__":
