@@ -165,7 +165,9 @@ fn attend_parallel(
 
 /// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj` rows
 /// are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs (`d`), on
-/// the widest vectors the CPU has (no FMA: bit-identical on every path).
+/// the widest vectors the CPU has. Every multiply-add is fused (one rounding), on every path,
+/// so every instruction set gives the same bits (an x86 CPU without FMA runs the portable
+/// loop through libm's `fmaf`: exact, slow).
 fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -173,8 +175,8 @@ fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx
             // SAFETY: the CPU has the feature.
             return unsafe { attend_avx512(proj, x, d, len, scores, ctx) };
         }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features.
             return unsafe { attend_avx2(proj, x, d, len, scores, ctx) };
         }
     }
@@ -196,7 +198,7 @@ unsafe fn attend_avx512(
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn attend_avx2(
     proj: &[f32],
     x: &[f32],
@@ -209,8 +211,10 @@ unsafe fn attend_avx2(
 }
 
 /// The attention loops over 16-lane vectors `V` (one zmm, two ymm, or an array): every lane
-/// is a plain IEEE multiply or add (no FMA), in the same order on every path, so every
-/// instruction set gives the same bits.
+/// is an IEEE fused multiply-add (or a plain add, in the reductions), in the same order on
+/// every path, so every instruction set gives the same bits. Queries go two at a time, so each
+/// key or value vector loaded serves both (the rows are not 64-byte aligned, and the loads,
+/// not the arithmetic, bound these loops); a query's sums are the same in either block.
 #[inline(always)]
 unsafe fn attend_body<V: Lanes>(
     proj: &[f32],
@@ -223,69 +227,115 @@ unsafe fn attend_body<V: Lanes>(
     let w = 2 * d;
     let groups = ctx.len() / (len * d).max(1);
     assert!(proj.len() >= groups * len * w && x.len() >= groups * len * d && scores.len() >= len);
+    let mut pair = [[0f32; ATTEND_MAX_LEN]; 2];
+    let pairs = if len <= ATTEND_MAX_LEN { len / 2 } else { 0 };
     for g in 0..groups {
         let pg = proj.as_ptr().add(g * len * w);
         let xg = x.as_ptr().add(g * len * d);
-        for i in 0..len {
-            let si = pg.add(i * w);
-            // The scores in register blocks of keys (each score is summed the same way in
-            // every block size, so the split does not change a bit).
-            let mut j = 0;
-            while j < len {
-                let out = scores.as_mut_ptr().add(j);
-                let xs = xg.add(j * d);
-                j += match len - j {
-                    8.. => dots::<V, 8>(si, xs, d, out),
-                    4.. => dots::<V, 4>(si, xs, d, out),
-                    _ => dots::<V, 1>(si, xs, d, out),
-                };
-            }
-            softmax(&mut scores[..len]);
-            // ctx_i = Σ_j p_j vo_j, one vector of lanes at a time held in a register (the sum
-            // over j in order, from 0).
-            let ci = ctx.as_mut_ptr().add((g * len + i) * d);
-            let full = d / LANES * LANES;
-            let mut c0 = 0;
-            while c0 < full {
-                // Up to four vectors at once: independent sums, so the adds overlap.
-                c0 += match (full - c0) / LANES {
-                    4.. => context::<V, 4>(&scores[..len], pg.add(d + c0), w, ci.add(c0)),
-                    2.. => context::<V, 2>(&scores[..len], pg.add(d + c0), w, ci.add(c0)),
-                    _ => context::<V, 1>(&scores[..len], pg.add(d + c0), w, ci.add(c0)),
-                };
-            }
-            for c in full..d {
-                let mut acc = 0f32;
-                for (j, &a) in scores[..len].iter().enumerate() {
-                    acc += a * *pg.add(j * w + d + c);
-                }
-                *ci.add(c) = acc;
-            }
+        let cg = ctx.as_mut_ptr().add(g * len * d);
+        for i in (0..2 * pairs).step_by(2) {
+            let [a, b] = &mut pair;
+            queries::<V, 2>(
+                pg,
+                xg,
+                cg,
+                d,
+                len,
+                [i, i + 1],
+                [&mut a[..len], &mut b[..len]],
+            );
+        }
+        for i in 2 * pairs..len {
+            queries::<V, 1>(pg, xg, cg, d, len, [i], [&mut scores[..len]]);
         }
     }
 }
 
-/// `out[c] = Σ_j p[j]·v_j[c]` for the `N·LANES` columns at `v` of rows `w` apart, each sum over
-/// `j` in order from 0; returns the columns done.
-///
-/// # Safety
-/// `v` valid for `p.len()` rows of `N·LANES` reads, `out` for that many writes; CPU features.
+/// Queries `rows` of one sequence (`pg`: its `[len, 2d]` projections, `xg`: its `[len, d]`
+/// inputs, `cg`: its `[len, d]` context rows): scores, softmax, context, each query's scores in
+/// its `sc` buffer (`len` each).
 #[inline(always)]
-unsafe fn context<V: Lanes, const N: usize>(
-    p: &[f32],
-    v: *const f32,
-    w: usize,
-    out: *mut f32,
-) -> usize {
-    let mut acc = [V::zero(); N];
-    for (j, &a) in p.iter().enumerate() {
-        let a = V::splat(a);
-        for (k, s) in acc.iter_mut().enumerate() {
-            *s = s.add(a.mul(V::load(v.add(j * w + k * LANES))));
+unsafe fn queries<V: Lanes, const Q: usize>(
+    pg: *const f32,
+    xg: *const f32,
+    cg: *mut f32,
+    d: usize,
+    len: usize,
+    rows: [usize; Q],
+    mut sc: [&mut [f32]; Q],
+) {
+    let w = 2 * d;
+    let si = rows.map(|i| pg.add(i * w));
+    // The scores in register blocks of keys (each score is summed the same way in every block
+    // size, so the split does not change a bit).
+    let mut j = 0;
+    while j < len {
+        let out: [*mut f32; Q] = std::array::from_fn(|q| sc[q].as_mut_ptr().add(j));
+        let xs = xg.add(j * d);
+        j += match (len - j, Q) {
+            (8.., _) if Q == 1 || V::WIDE => dots::<V, 8, Q>(si, xs, d, out),
+            (4.., _) => dots::<V, 4, Q>(si, xs, d, out),
+            _ => dots::<V, 1, Q>(si, xs, d, out),
+        };
+    }
+    for s in sc.iter_mut() {
+        softmax(s);
+    }
+    // ctx_i = Σ_j p_j vo_j, one vector of lanes at a time held in a register (the sum over j
+    // in order, from 0).
+    let ci = rows.map(|i| cg.add(i * d));
+    let p: [&[f32]; Q] = std::array::from_fn(|q| &*sc[q]);
+    let full = d / LANES * LANES;
+    let mut c0 = 0;
+    while c0 < full {
+        // Up to four vectors at once: independent sums, so the multiply-adds overlap.
+        let out = ci.map(|c| c.add(c0));
+        c0 += match (full - c0) / LANES {
+            4.. => context::<V, 4, Q>(p, pg.add(d + c0), w, out),
+            2.. => context::<V, 2, Q>(p, pg.add(d + c0), w, out),
+            _ => context::<V, 1, Q>(p, pg.add(d + c0), w, out),
+        };
+    }
+    for c in full..d {
+        for (q, &o) in ci.iter().enumerate() {
+            let mut acc = 0f32;
+            for (j, &a) in p[q].iter().enumerate() {
+                acc += a * *pg.add(j * w + d + c);
+            }
+            *o.add(c) = acc;
         }
     }
-    for (k, s) in acc.iter().enumerate() {
-        s.store(out.add(k * LANES));
+}
+
+/// `out[q][c] = Σ_j p[q][j]·v_j[c]` for the `N·LANES` columns at `v` of rows `w` apart, each
+/// sum over `j` in order from 0, for `Q` queries at once; returns the columns done.
+///
+/// # Safety
+/// `v` valid for `p[q].len()` rows of `N·LANES` reads (all `p[q]` the same length), every
+/// `out[q]` for that many writes; CPU features.
+// Index loops: each index addresses several arrays at once.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn context<V: Lanes, const N: usize, const Q: usize>(
+    p: [&[f32]; Q],
+    v: *const f32,
+    w: usize,
+    out: [*mut f32; Q],
+) -> usize {
+    let mut acc = [[V::zero(); N]; Q];
+    for j in 0..p[0].len() {
+        let a: [V; Q] = std::array::from_fn(|q| V::splat(p[q][j]));
+        for k in 0..N {
+            let vv = V::load(v.add(j * w + k * LANES));
+            for q in 0..Q {
+                acc[q][k] = acc[q][k].fma(a[q], vv);
+            }
+        }
+    }
+    for (q, acc) in acc.iter().enumerate() {
+        for (k, s) in acc.iter().enumerate() {
+            s.store(out[q].add(k * LANES));
+        }
     }
     N * LANES
 }
@@ -293,46 +343,56 @@ unsafe fn context<V: Lanes, const N: usize>(
 /// Lanes of the attention vectors.
 const LANES: usize = 16;
 
-/// `out[j] = s · x_j` for the `N` rows `x_j` (`d` apart) at `x`; returns `N`. Each dot sums
-/// its lanes over the chunks in order, the tail lanes after them, then the lanes pairwise
-/// ([`Lanes::sum`]).
+/// `out[q][j] = s[q] · x_j` for the `N` rows `x_j` (`d` apart) at `x` and `Q` queries; returns
+/// `N`. Each dot sums its lanes over the chunks in order, the tail lanes after them, then the
+/// lanes pairwise ([`Lanes::sum`]).
 ///
 /// # Safety
-/// `s` valid for `d` reads, `x` for `N·d`, `out` for `N` writes; CPU features of `V`.
+/// Every `s[q]` valid for `d` reads, `x` for `N·d`, every `out[q]` for `N` writes; CPU
+/// features of `V`.
+// Index loops: each index addresses several arrays at once.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
-unsafe fn dots<V: Lanes, const N: usize>(
-    s: *const f32,
+unsafe fn dots<V: Lanes, const N: usize, const Q: usize>(
+    s: [*const f32; Q],
     x: *const f32,
     d: usize,
-    out: *mut f32,
+    out: [*mut f32; Q],
 ) -> usize {
-    let mut acc = [V::zero(); N];
+    let mut acc = [[V::zero(); N]; Q];
     let full = d / LANES * LANES;
     for c in (0..full).step_by(LANES) {
-        let sv = V::load(s.add(c));
-        for (j, a) in acc.iter_mut().enumerate() {
-            *a = a.add(sv.mul(V::load(x.add(j * d + c))));
+        let sv: [V; Q] = std::array::from_fn(|q| V::load(s[q].add(c)));
+        for j in 0..N {
+            let xv = V::load(x.add(j * d + c));
+            for q in 0..Q {
+                acc[q][j] = acc[q][j].fma(sv[q], xv);
+            }
         }
     }
-    for (j, a) in acc.iter().enumerate() {
-        let mut h = [0f32; LANES];
-        a.store(h.as_mut_ptr());
-        for (l, c) in (full..d).enumerate() {
-            h[l] += *s.add(c) * *x.add(j * d + c);
+    for (q, acc) in acc.iter().enumerate() {
+        for (j, a) in acc.iter().enumerate() {
+            let mut h = [0f32; LANES];
+            a.store(h.as_mut_ptr());
+            for (l, c) in (full..d).enumerate() {
+                h[l] += *s[q].add(c) * *x.add(j * d + c);
+            }
+            *out[q].add(j) = V::from_array(h).sum();
         }
-        *out.add(j) = V::from_array(h).sum();
     }
     N
 }
 
 /// A vector of [`LANES`] floats.
 trait Lanes: Copy {
+    /// 32 registers: room for two queries' accumulators of eight keys.
+    const WIDE: bool;
     unsafe fn zero() -> Self;
     unsafe fn splat(v: f32) -> Self;
     unsafe fn load(p: *const f32) -> Self;
     unsafe fn store(self, p: *mut f32);
-    unsafe fn add(self, o: Self) -> Self;
-    unsafe fn mul(self, o: Self) -> Self;
+    /// `self + a·b` in every lane, rounded once.
+    unsafe fn fma(self, a: Self, b: Self) -> Self;
     unsafe fn from_array(h: [f32; LANES]) -> Self {
         Self::load(h.as_ptr())
     }
@@ -356,6 +416,7 @@ trait Lanes: Copy {
 struct Scalar([f32; LANES]);
 
 impl Lanes for Scalar {
+    const WIDE: bool = false;
     unsafe fn zero() -> Self {
         Scalar([0.0; LANES])
     }
@@ -368,11 +429,8 @@ impl Lanes for Scalar {
     unsafe fn store(self, p: *mut f32) {
         std::ptr::write_unaligned(p as *mut [f32; LANES], self.0)
     }
-    unsafe fn add(self, o: Self) -> Self {
-        Scalar(std::array::from_fn(|l| self.0[l] + o.0[l]))
-    }
-    unsafe fn mul(self, o: Self) -> Self {
-        Scalar(std::array::from_fn(|l| self.0[l] * o.0[l]))
+    unsafe fn fma(self, a: Self, b: Self) -> Self {
+        Scalar(std::array::from_fn(|l| self.0[l] + a.0[l] * b.0[l]))
     }
 }
 
@@ -386,6 +444,7 @@ mod x86 {
     pub(super) struct Zmm(__m512);
 
     impl Lanes for Zmm {
+        const WIDE: bool = true;
         #[inline(always)]
         unsafe fn zero() -> Self {
             Zmm(_mm512_setzero_ps())
@@ -403,12 +462,8 @@ mod x86 {
             _mm512_storeu_ps(p, self.0)
         }
         #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            Zmm(_mm512_add_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn mul(self, o: Self) -> Self {
-            Zmm(_mm512_mul_ps(self.0, o.0))
+        unsafe fn fma(self, a: Self, b: Self) -> Self {
+            Zmm(_mm512_add_ps(self.0, _mm512_mul_ps(a.0, b.0)))
         }
         #[inline(always)]
         unsafe fn sum(self) -> f32 {
@@ -428,6 +483,7 @@ mod x86 {
     pub(super) struct Ymm2(__m256, __m256);
 
     impl Lanes for Ymm2 {
+        const WIDE: bool = false;
         #[inline(always)]
         unsafe fn zero() -> Self {
             Ymm2(_mm256_setzero_ps(), _mm256_setzero_ps())
@@ -446,12 +502,11 @@ mod x86 {
             _mm256_storeu_ps(p.add(LANES / 2), self.1)
         }
         #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            Ymm2(_mm256_add_ps(self.0, o.0), _mm256_add_ps(self.1, o.1))
-        }
-        #[inline(always)]
-        unsafe fn mul(self, o: Self) -> Self {
-            Ymm2(_mm256_mul_ps(self.0, o.0), _mm256_mul_ps(self.1, o.1))
+        unsafe fn fma(self, a: Self, b: Self) -> Self {
+            Ymm2(
+                _mm256_add_ps(self.0, _mm256_mul_ps(a.0, b.0)),
+                _mm256_add_ps(self.1, _mm256_mul_ps(a.1, b.1)),
+            )
         }
         #[inline(always)]
         unsafe fn sum(self) -> f32 {
@@ -505,7 +560,7 @@ mod tests {
     #[test]
     fn attend_paths_are_bit_identical() {
         let mut r = crate::rng::SplitMix64::new(3);
-        for (d, len) in [(24, 16), (259, 16), (131, 4), (19, 5), (7, 13)] {
+        for (d, len) in [(24, 16), (259, 16), (131, 4), (19, 5), (7, 13), (9, 70)] {
             let groups = 3;
             let mut u = |n: usize| -> Vec<f32> {
                 (0..n).map(|_| r.unit_f64() as f32 * 2.0 - 1.0).collect()
@@ -514,13 +569,13 @@ mod tests {
             let run = |f: AttendFn| {
                 let mut c = vec![0f32; groups * len * d];
                 // SAFETY: only called for paths the CPU has (checked below).
-                unsafe { f(&proj, &x, d, len, &mut [0f32; 16], &mut c) };
+                unsafe { f(&proj, &x, d, len, &mut vec![0f32; len], &mut c) };
                 c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
             };
             let want = run(attend_body::<Scalar>);
             #[cfg(target_arch = "x86_64")]
             {
-                if std::is_x86_feature_detected!("avx2") {
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
                     assert_eq!(run(attend_avx2), want, "avx2 d {d} len {len}");
                 }
                 if std::is_x86_feature_detected!("avx512f") {
