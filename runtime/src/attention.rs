@@ -165,9 +165,7 @@ fn attend_parallel(
 
 /// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj` rows
 /// are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs (`d`), on
-/// the widest vectors the CPU has. Every multiply-add is fused (one rounding), on every path,
-/// so every instruction set gives the same bits (an x86 CPU without FMA runs the portable
-/// loop through libm's `fmaf`: exact, slow).
+/// the widest vectors the CPU has (no FMA: bit-identical on every path).
 fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -175,8 +173,8 @@ fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx
             // SAFETY: the CPU has the feature.
             return unsafe { attend_avx512(proj, x, d, len, scores, ctx) };
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has the features.
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has the feature.
             return unsafe { attend_avx2(proj, x, d, len, scores, ctx) };
         }
     }
@@ -198,7 +196,7 @@ unsafe fn attend_avx512(
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+#[target_feature(enable = "avx2")]
 unsafe fn attend_avx2(
     proj: &[f32],
     x: &[f32],
@@ -211,8 +209,8 @@ unsafe fn attend_avx2(
 }
 
 /// The attention loops over 16-lane vectors `V` (one zmm, two ymm, or an array): every lane
-/// is an IEEE fused multiply-add (or a plain add, in the reductions), in the same order on
-/// every path, so every instruction set gives the same bits. Queries go two at a time, so each
+/// is a plain IEEE multiply or add (no FMA), in the same order on every path, so every
+/// instruction set gives the same bits. Queries go two at a time, so each
 /// key or value vector loaded serves both (the rows are not 64-byte aligned, and the loads,
 /// not the arithmetic, bound these loops); a query's sums are the same in either block.
 #[inline(always)]
@@ -328,7 +326,7 @@ unsafe fn context<V: Lanes, const N: usize, const Q: usize>(
         for k in 0..N {
             let vv = V::load(v.add(j * w + k * LANES));
             for q in 0..Q {
-                acc[q][k] = acc[q][k].fma(a[q], vv);
+                acc[q][k] = acc[q][k].mul_add(a[q], vv);
             }
         }
     }
@@ -366,7 +364,7 @@ unsafe fn dots<V: Lanes, const N: usize, const Q: usize>(
         for j in 0..N {
             let xv = V::load(x.add(j * d + c));
             for q in 0..Q {
-                acc[q][j] = acc[q][j].fma(sv[q], xv);
+                acc[q][j] = acc[q][j].mul_add(sv[q], xv);
             }
         }
     }
@@ -391,8 +389,8 @@ trait Lanes: Copy {
     unsafe fn splat(v: f32) -> Self;
     unsafe fn load(p: *const f32) -> Self;
     unsafe fn store(self, p: *mut f32);
-    /// `self + a·b` in every lane, rounded once.
-    unsafe fn fma(self, a: Self, b: Self) -> Self;
+    /// `self + a·b` in every lane: a multiply, then an add (two roundings; no FMA).
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self;
     unsafe fn from_array(h: [f32; LANES]) -> Self {
         Self::load(h.as_ptr())
     }
@@ -429,7 +427,7 @@ impl Lanes for Scalar {
     unsafe fn store(self, p: *mut f32) {
         std::ptr::write_unaligned(p as *mut [f32; LANES], self.0)
     }
-    unsafe fn fma(self, a: Self, b: Self) -> Self {
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self {
         Scalar(std::array::from_fn(|l| self.0[l] + a.0[l] * b.0[l]))
     }
 }
@@ -462,7 +460,7 @@ mod x86 {
             _mm512_storeu_ps(p, self.0)
         }
         #[inline(always)]
-        unsafe fn fma(self, a: Self, b: Self) -> Self {
+        unsafe fn mul_add(self, a: Self, b: Self) -> Self {
             Zmm(_mm512_add_ps(self.0, _mm512_mul_ps(a.0, b.0)))
         }
         #[inline(always)]
@@ -502,7 +500,7 @@ mod x86 {
             _mm256_storeu_ps(p.add(LANES / 2), self.1)
         }
         #[inline(always)]
-        unsafe fn fma(self, a: Self, b: Self) -> Self {
+        unsafe fn mul_add(self, a: Self, b: Self) -> Self {
             Ymm2(
                 _mm256_add_ps(self.0, _mm256_mul_ps(a.0, b.0)),
                 _mm256_add_ps(self.1, _mm256_mul_ps(a.1, b.1)),
@@ -575,7 +573,7 @@ mod tests {
             let want = run(attend_body::<Scalar>);
             #[cfg(target_arch = "x86_64")]
             {
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                if std::is_x86_feature_detected!("avx2") {
                     assert_eq!(run(attend_avx2), want, "avx2 d {d} len {len}");
                 }
                 if std::is_x86_feature_detected!("avx512f") {
