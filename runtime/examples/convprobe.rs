@@ -4,7 +4,8 @@
 //! `convprobe [THREADS] [REPS]` prints one line per case with a checksum of the output bits, so
 //! two builds compare side by side for speed and bit-identity (`THREADS` > 1: process CPU time).
 //! `CONV_ONLY=1`: the 224→192 convolution alone (for `perf record`); `PAIRS=1`: print the
-//! pairs per kernel offset.
+//! pairs per kernel offset; `INT8=1`: int8 weights (per-channel scales) instead of f32;
+//! `SIZES=112x96,96x96`: the (cin, cout) pairs to run instead of 224×192 and 192×192.
 use econgrasp_runtime::cpu_time::{process_ns, thread_ns};
 use econgrasp_runtime::kernel_map::CoordHierarchy;
 use econgrasp_runtime::kernels::{set_threads, PackedMatrix, QuantBuf, Weights};
@@ -74,7 +75,18 @@ fn main() {
             w[w.len() / 2] * 1e3
         );
     };
-    for (cin, cout) in [(224, 192), (192, 192)] {
+    let int8 = std::env::var("INT8").is_ok();
+    let sizes: Vec<(usize, usize)> = match std::env::var("SIZES") {
+        Ok(v) => v
+            .split(',')
+            .filter_map(|p| {
+                let (a, b) = p.split_once('x')?;
+                Some((a.parse().ok()?, b.parse().ok()?))
+            })
+            .collect(),
+        Err(_) => vec![(224, 192), (192, 192)],
+    };
+    for (cin, cout) in sizes {
         let spec = LayerSpec {
             name: "probe".into(),
             kind: LayerKind::Sparse { k: 3, stride: 1 },
@@ -82,14 +94,18 @@ fn main() {
             cout,
             bn: false,
         };
-        let conv = SparseConv::new(
-            &spec,
-            &Weights::F32(rand_vec(27 * cin * cout, 1)),
-            rand_vec(cout, 2),
-        )
-        .unwrap();
+        let wf = rand_vec(27 * cin * cout, 1);
+        let w = if int8 {
+            Weights::I8 {
+                q: wf.iter().map(|v| (v * 254.0) as i8).collect(),
+                scale: (0..cout).map(|o| 0.01 + 0.0001 * o as f32).collect(),
+            }
+        } else {
+            Weights::F32(wf)
+        };
+        let conv = SparseConv::new(&spec, &w, rand_vec(cout, 2)).unwrap();
         let x = rand_vec(n * cin, 3);
-        if std::env::var("CONV_ONLY").is_ok() && cin != 224 {
+        if std::env::var("CONV_ONLY").is_ok() && cin != 224 && std::env::var("SIZES").is_err() {
             continue;
         }
         let mut y = vec![0f32; n * cout];
