@@ -227,35 +227,70 @@ unsafe fn attend_body<V: Lanes>(
     assert!(proj.len() >= groups * len * w && x.len() >= groups * len * d && scores.len() >= len);
     let mut pair = [[0f32; ATTEND_MAX_LEN]; 2];
     let pairs = if len <= ATTEND_MAX_LEN { len / 2 } else { 0 };
+    // Short sequences of rows up to ALIGNED_D wide are first copied to 64-byte aligned rows
+    // (a row stride of whole vectors), so that no load of the loops splits a cache line.
+    let aligned = len <= ALIGNED_LEN && d <= ALIGNED_D;
+    let ld = d.div_ceil(LANES) * LANES;
+    let (mut xa, mut va) = (
+        Aligned([0.0; ALIGNED_LEN * ALIGNED_D]),
+        Aligned([0.0; ALIGNED_LEN * ALIGNED_D]),
+    );
     for g in 0..groups {
         let pg = proj.as_ptr().add(g * len * w);
         let xg = x.as_ptr().add(g * len * d);
         let cg = ctx.as_mut_ptr().add(g * len * d);
+        let (keys, values) = if aligned {
+            for j in 0..len {
+                copy_row::<V>(xg.add(j * d), xa.0.as_mut_ptr().add(j * ld), d);
+                copy_row::<V>(pg.add(j * w + d), va.0.as_mut_ptr().add(j * ld), d);
+            }
+            ((xa.0.as_ptr(), ld), (va.0.as_ptr(), ld))
+        } else {
+            ((xg, d), (pg.add(d), w))
+        };
         for i in (0..2 * pairs).step_by(2) {
             let [a, b] = &mut pair;
-            queries::<V, 2>(
-                pg,
-                xg,
-                cg,
-                d,
-                len,
-                [i, i + 1],
-                [&mut a[..len], &mut b[..len]],
-            );
+            let sc = [&mut a[..len], &mut b[..len]];
+            queries::<V, 2>(pg, keys, values, cg, d, len, [i, i + 1], sc);
         }
         for i in 2 * pairs..len {
-            queries::<V, 1>(pg, xg, cg, d, len, [i], [&mut scores[..len]]);
+            queries::<V, 1>(pg, keys, values, cg, d, len, [i], [&mut scores[..len]]);
         }
     }
 }
 
-/// Queries `rows` of one sequence (`pg`: its `[len, 2d]` projections, `xg`: its `[len, d]`
-/// inputs, `cg`: its `[len, d]` context rows): scores, softmax, context, each query's scores in
-/// its `sc` buffer (`len` each).
+/// Longest sequence and widest row [`attend_body`] copies to aligned rows (the heads use 16
+/// and 4 rows, 259 and 64 wide); 32 KB of stack for each of the two copies.
+const ALIGNED_LEN: usize = 16;
+const ALIGNED_D: usize = 512;
+
+#[repr(C, align(64))]
+struct Aligned([f32; ALIGNED_LEN * ALIGNED_D]);
+
+/// `dst[..d] = src[..d]` in whole vectors, then the tail.
+///
+/// # Safety
+/// `src` valid for `d` reads, `dst` for `d` writes; CPU features of `V`.
+#[inline(always)]
+unsafe fn copy_row<V: Lanes>(src: *const f32, dst: *mut f32, d: usize) {
+    let full = d / LANES * LANES;
+    for c in (0..full).step_by(LANES) {
+        V::load(src.add(c)).store(dst.add(c));
+    }
+    for c in full..d {
+        *dst.add(c) = *src.add(c);
+    }
+}
+
+/// Queries `rows` of one sequence (`pg`: its `[len, 2d]` projections, `keys`: its inputs and
+/// their row stride, `values`: its `vo` rows and their stride, `cg`: its `[len, d]` context
+/// rows): scores, softmax, context, each query's scores in its `sc` buffer (`len` each).
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn queries<V: Lanes, const Q: usize>(
     pg: *const f32,
-    xg: *const f32,
+    keys: (*const f32, usize),
+    values: (*const f32, usize),
     cg: *mut f32,
     d: usize,
     len: usize,
@@ -263,17 +298,19 @@ unsafe fn queries<V: Lanes, const Q: usize>(
     mut sc: [&mut [f32]; Q],
 ) {
     let w = 2 * d;
+    let (xg, xld) = keys;
+    let (vg, vld) = values;
     let si = rows.map(|i| pg.add(i * w));
     // The scores in register blocks of keys (each score is summed the same way in every block
     // size, so the split does not change a bit).
     let mut j = 0;
     while j < len {
         let out: [*mut f32; Q] = std::array::from_fn(|q| sc[q].as_mut_ptr().add(j));
-        let xs = xg.add(j * d);
+        let xs = xg.add(j * xld);
         j += match (len - j, Q) {
-            (8.., _) if Q == 1 || V::WIDE => dots::<V, 8, Q>(si, xs, d, out),
-            (4.., _) => dots::<V, 4, Q>(si, xs, d, out),
-            _ => dots::<V, 1, Q>(si, xs, d, out),
+            (8.., _) if Q == 1 || V::WIDE => dots::<V, 8, Q>(si, xs, d, xld, out),
+            (4.., _) => dots::<V, 4, Q>(si, xs, d, xld, out),
+            _ => dots::<V, 1, Q>(si, xs, d, xld, out),
         };
     }
     for s in sc.iter_mut() {
@@ -289,16 +326,16 @@ unsafe fn queries<V: Lanes, const Q: usize>(
         // Up to four vectors at once: independent sums, so the multiply-adds overlap.
         let out = ci.map(|c| c.add(c0));
         c0 += match (full - c0) / LANES {
-            4.. => context::<V, 4, Q>(p, pg.add(d + c0), w, out),
-            2.. => context::<V, 2, Q>(p, pg.add(d + c0), w, out),
-            _ => context::<V, 1, Q>(p, pg.add(d + c0), w, out),
+            4.. => context::<V, 4, Q>(p, vg.add(c0), vld, out),
+            2.. => context::<V, 2, Q>(p, vg.add(c0), vld, out),
+            _ => context::<V, 1, Q>(p, vg.add(c0), vld, out),
         };
     }
     for c in full..d {
         for (q, &o) in ci.iter().enumerate() {
             let mut acc = 0f32;
             for (j, &a) in p[q].iter().enumerate() {
-                acc += a * *pg.add(j * w + d + c);
+                acc += a * *vg.add(j * vld + c);
             }
             *o.add(c) = acc;
         }
@@ -341,12 +378,12 @@ unsafe fn context<V: Lanes, const N: usize, const Q: usize>(
 /// Lanes of the attention vectors.
 const LANES: usize = 16;
 
-/// `out[q][j] = s[q] · x_j` for the `N` rows `x_j` (`d` apart) at `x` and `Q` queries; returns
+/// `out[q][j] = s[q] · x_j` for the `N` rows `x_j` (`d` wide, `ld` apart) at `x` and `Q` queries; returns
 /// `N`. Each dot sums its lanes over the chunks in order, the tail lanes after them, then the
 /// lanes pairwise ([`Lanes::sum`]).
 ///
 /// # Safety
-/// Every `s[q]` valid for `d` reads, `x` for `N·d`, every `out[q]` for `N` writes; CPU
+/// Every `s[q]` valid for `d` reads, `x` for `N` rows, every `out[q]` for `N` writes; CPU
 /// features of `V`.
 // Index loops: each index addresses several arrays at once.
 #[allow(clippy::needless_range_loop)]
@@ -355,6 +392,7 @@ unsafe fn dots<V: Lanes, const N: usize, const Q: usize>(
     s: [*const f32; Q],
     x: *const f32,
     d: usize,
+    ld: usize,
     out: [*mut f32; Q],
 ) -> usize {
     let mut acc = [[V::zero(); N]; Q];
@@ -362,7 +400,7 @@ unsafe fn dots<V: Lanes, const N: usize, const Q: usize>(
     for c in (0..full).step_by(LANES) {
         let sv: [V; Q] = std::array::from_fn(|q| V::load(s[q].add(c)));
         for j in 0..N {
-            let xv = V::load(x.add(j * d + c));
+            let xv = V::load(x.add(j * ld + c));
             for q in 0..Q {
                 acc[q][j] = acc[q][j].mul_add(sv[q], xv);
             }
@@ -373,7 +411,7 @@ unsafe fn dots<V: Lanes, const N: usize, const Q: usize>(
             let mut h = [0f32; LANES];
             a.store(h.as_mut_ptr());
             for (l, c) in (full..d).enumerate() {
-                h[l] += *s[q].add(c) * *x.add(j * d + c);
+                h[l] += *s[q].add(c) * *x.add(j * ld + c);
             }
             *out[q].add(j) = V::from_array(h).sum();
         }
