@@ -117,6 +117,10 @@ impl Attention {
 
 /// Sequences per task when [`attend`] is split over the kernels' worker pool.
 const ATTEND_TASK_GROUPS: usize = 16;
+/// Multiply-adds of the scores (as many again for the context) from which [`attend_parallel`]
+/// splits over the pool: below, about 0.2 ms on one core, waking a busy second core costs more
+/// (the edge preset's attn4, 0.13 M, ran 1.5× slower split; its attn16, 8.6 M, gains).
+const ATTEND_PAR_MIN: usize = 1 << 21;
 /// Longest sequence whose scores fit a task's stack buffer (the heads use 16 and 4).
 const ATTEND_MAX_LEN: usize = 64;
 
@@ -132,7 +136,7 @@ fn attend_parallel(
 ) {
     let groups = ctx.len() / (len * d).max(1);
     let tasks = groups.div_ceil(ATTEND_TASK_GROUPS);
-    if len > ATTEND_MAX_LEN || tasks < 2 {
+    if len > ATTEND_MAX_LEN || tasks < 2 || groups * len * len * d < ATTEND_PAR_MIN {
         return attend(proj, x, d, len, scores, ctx);
     }
 
@@ -574,6 +578,7 @@ mod tests {
     #[test]
     fn attend_parallel_equals_attend() {
         let (d, len, groups) = (24, 16, 3 * ATTEND_TASK_GROUPS + 5);
+        let groups = groups.max(ATTEND_PAR_MIN.div_ceil(len * len * d));
         let mut r = crate::rng::SplitMix64::new(7);
         let mut u =
             |n: usize| -> Vec<f32> { (0..n).map(|_| r.unit_f64() as f32 * 2.0 - 1.0).collect() };

@@ -342,7 +342,7 @@ impl Heads {
             self.cylinder.local_xyz(seed_xyz, cs, rs, idx, local);
         };
         let tasks = (crate::kernels::threads() * 4).min(m.div_ceil(CYLINDER_TASK_SEEDS));
-        if tasks < 2 {
+        if tasks < 2 || m < CYLINDER_MIN_SEEDS {
             return part(0, m, idx, local);
         }
         let (pi, pl) = (SharedMut(idx.as_mut_ptr()), SharedMut(local.as_mut_ptr()));
@@ -626,7 +626,7 @@ fn group0_body(w: &XyzWeights, local: &[f32], idx: &[u32], fproj: &[f32], hidden
 /// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
 pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     let tasks = (crate::kernels::threads() * 2).min(rows / 16);
-    if tasks < 2 || rows * width < 1 << 15 {
+    if tasks < 2 || rows * width < PAR_MIN_VALUES {
         return f(0, rows);
     }
     crate::kernels::with_global_pool(|pool| match pool {
@@ -635,8 +635,14 @@ pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize
     })
 }
 
-/// Seeds per task of the parallel cylinder query.
+/// Values from which [`for_row_ranges`] splits over the pool (a pass over fewer costs less than
+/// waking a busy second core).
+const PAR_MIN_VALUES: usize = 1 << 18;
+
+/// Seeds per task of the parallel cylinder query, and the fewest seeds it splits (the edge
+/// preset's 256 take about 0.1 ms on one core).
 const CYLINDER_TASK_SEEDS: usize = 32;
+const CYLINDER_MIN_SEEDS: usize = 512;
 
 /// The buffers of [`Heads::group_chunks`], shared by its tasks.
 struct ChunkBufs {
@@ -961,10 +967,11 @@ mod tests {
 
     #[test]
     fn heads_on_two_threads_equal_one_thread() {
-        let cfg = ArchConfig::edge();
-        // Every seed makes the view head's and attn4's row passes go parallel too; 101 leaves
-        // the last chunk partial.
-        assert!(cfg.num_seeds * 4 * cfg.token_dim >= 1 << 15);
+        let cfg = ArchConfig::paper();
+        // Every seed makes the view head's, the cylinder query's and attn4's row passes go
+        // parallel too; 101 leaves the last chunk partial.
+        assert!(cfg.num_seeds * 4 * cfg.token_dim >= PAR_MIN_VALUES);
+        assert!(cfg.num_seeds >= CYLINDER_MIN_SEEDS);
         for m in [101, cfg.num_seeds] {
             two_threads_equal_one(&cfg, m);
         }

@@ -80,8 +80,10 @@ impl Dense {
     }
 }
 
-/// Layers below this many flops run on the calling thread (a dispatch costs a few µs).
-const PAR_MIN_FLOPS: u64 = 1 << 22;
+/// Layers below this many flops (about 0.25 ms on one core) run on the calling thread: a
+/// dispatch costs a few µs on an idle machine, and far more when the other core is busy (the
+/// edge preset's heads layers, 4–20 MFLOP, ran 2–3× slower on two threads of a loaded VM).
+const PAR_MIN_FLOPS: u64 = 1 << 25;
 /// Row ranges of a split layer start at multiples of this (the micro-kernels' row blocks).
 const ROW_ALIGN: usize = 48;
 
