@@ -272,4 +272,15 @@ impl I8Kernel for AmxI8 {
     unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
         super::avx512::load_row512(src, n, dst, padded, 0)
     }
+
+    unsafe fn load_rows(
+        src: &[*const u8; MAX_MR],
+        mr: usize,
+        k0: usize,
+        n: usize,
+        dst: *mut u8,
+        padded: usize,
+    ) {
+        super::avx512::load_rows512(src, mr, k0, n, dst, padded, 0)
+    }
 }

@@ -209,6 +209,48 @@ impl I8Kernel for Avx512Vnni {
     unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
         load_row512(src, n, dst, padded, 0x80)
     }
+    unsafe fn load_rows(
+        src: &[*const u8; MAX_MR],
+        mr: usize,
+        k0: usize,
+        n: usize,
+        dst: *mut u8,
+        padded: usize,
+    ) {
+        load_rows512(src, mr, k0, n, dst, padded, 0x80)
+    }
+}
+
+/// [`I8Kernel::load_rows`] with [`load_row512`]'s loads and stores: the masks computed once
+/// for the block, the row loop inside this instruction set.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(crate) unsafe fn load_rows512(
+    src: &[*const u8; MAX_MR],
+    mr: usize,
+    k0: usize,
+    n: usize,
+    dst: *mut u8,
+    padded: usize,
+    xor: u8,
+) {
+    let fill = _mm512_set1_epi8(xor as i8);
+    let chunks = padded.div_ceil(64);
+    if chunks == 2 && n > 64 {
+        // The common row of 65..=128 bytes: one full and one masked load.
+        let m1: __mmask64 = if n >= 128 { !0 } else { (1u64 << (n - 64)) - 1 };
+        for r in 0..mr {
+            let s = src[r].add(k0);
+            let d = dst.add(r * STRIP_I8);
+            let v0 = _mm512_loadu_si512(s as *const _);
+            let v1 = _mm512_mask_loadu_epi8(fill, m1, s.add(64) as *const i8);
+            _mm512_storeu_si512(d as *mut _, v0);
+            _mm512_storeu_si512(d.add(64) as *mut _, v1);
+        }
+        return;
+    }
+    for r in 0..mr {
+        load_row512(src[r].add(k0), n, dst.add(r * STRIP_I8), padded, xor);
+    }
 }
 
 /// [`I8Kernel::load_row`] in 64-byte masked loads (no `memcpy` call per row).

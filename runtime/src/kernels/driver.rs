@@ -95,6 +95,24 @@ pub(crate) trait I8Kernel {
         std::ptr::copy_nonoverlapping(src, dst, n);
         std::ptr::write_bytes(dst.add(n), Self::XOR, padded - n);
     }
+    /// [`load_row`](Self::load_row) for the rows `0..mr` of a block: row `r` from
+    /// `src[r] + k0` into the strip at `dst + r·STRIP_I8` (one call per block, so a kernel can
+    /// keep the loop inside its own instruction set).
+    ///
+    /// # Safety
+    /// As for [`load_row`](Self::load_row), for every row.
+    unsafe fn load_rows(
+        src: &[*const u8; MAX_MR],
+        mr: usize,
+        k0: usize,
+        n: usize,
+        dst: *mut u8,
+        padded: usize,
+    ) {
+        for r in 0..mr {
+            Self::load_row(src[r].add(k0), n, dst.add(r * STRIP_I8), padded);
+        }
+    }
     /// `max |x[i]|` over `n` floats.
     ///
     /// # Safety
@@ -303,11 +321,11 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
             let kc = kcs.min(cin - k0);
             let kc4 = kc.div_ceil(4) * 4;
             let kcp = kc.div_ceil(K::KPAD) * K::KPAD;
-            for r in 0..mr {
-                let dst = a.add(r * STRIP_I8);
-                if ops.xq.is_some() {
-                    K::load_row(qrows[r].add(k0), kc4, dst, kcp);
-                } else {
+            if ops.xq.is_some() {
+                K::load_rows(&qrows, mr, k0, kc4, a, kcp);
+            } else {
+                for r in 0..mr {
+                    let dst = a.add(r * STRIP_I8);
                     K::quantize_padded(xs[r].add(k0), kc, inv[r], dst, kcp);
                 }
             }
