@@ -3,8 +3,9 @@
 //! Threads are spawned once; [`ThreadPool::run`] hands them a borrowed closure, joins in itself and
 //! returns when every task is done, so nothing is allocated per call (the job is passed as a
 //! lifetime-erased pointer that is only dereferenced while `run` is on the stack). Workers spin
-//! briefly after a job before sleeping on a condvar, so back-to-back GEMMs (one per kernel offset)
-//! do not pay a futex wake-up each. A `run` that finds the pool busy (nested or concurrent use)
+//! for a while after a job before sleeping on a condvar, so that the products of one frame, with
+//! the short serial stages between them, do not pay a wake-up each (on a virtual machine waking
+//! an idle vCPU costs tens of µs, and a frame has dozens of dispatches). A `run` that finds the pool busy (nested or concurrent use)
 //! runs its tasks on the calling thread, which gives the same results and cannot deadlock.
 
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
@@ -13,8 +14,24 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, TryLockError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// How long an idle worker spins before it blocks.
-const SPIN: Duration = Duration::from_micros(100);
+/// How long an idle worker (and a caller waiting for its workers) spins before it blocks,
+/// unless `ECONGRASP_SPIN_US` says otherwise. 2 ms covers the serial stages between one
+/// frame's products, so a worker wakes about once per frame. On the idle 2-vCPU VM, 2 threads,
+/// medians of ABBA runs' p50: edge int8 23.8 → 18.1 ms (8 runs of 100 frames each), paper int8
+/// 93.6 → 72.5 ms (6 of 40) from a 100 µs spin to 2 ms. On a machine whose cores are busy with
+/// other work a spinning worker takes CPU from them (edge 26–36 → 48–56 ms at load 4 with a
+/// 5 ms spin); there a short spin (`ECONGRASP_SPIN_US=100`) is better.
+const DEFAULT_SPIN: Duration = Duration::from_millis(2);
+/// The largest spin `ECONGRASP_SPIN_US` may ask for (a typo must not make workers spin forever).
+const MAX_SPIN: Duration = Duration::from_millis(100);
+
+/// `ECONGRASP_SPIN_US` (µs, at most [`MAX_SPIN`]), else [`DEFAULT_SPIN`].
+fn spin_from_env() -> Duration {
+    std::env::var("ECONGRASP_SPIN_US")
+        .ok()
+        .and_then(|s| s.trim().parse::<u64>().ok())
+        .map_or(DEFAULT_SPIN, |us| Duration::from_micros(us).min(MAX_SPIN))
+}
 
 type Task = dyn Fn(usize) + Sync;
 
@@ -43,6 +60,8 @@ struct Shared {
     next: AtomicUsize,
     finished: AtomicUsize,
     panicked: AtomicBool,
+    /// How long idle threads spin before they block.
+    spin: Duration,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -63,8 +82,14 @@ impl std::fmt::Debug for ThreadPool {
 }
 
 impl ThreadPool {
-    /// A pool of `threads` in total: the caller of [`run`](Self::run) plus `threads - 1` workers.
+    /// A pool of `threads` in total: the caller of [`run`](Self::run) plus `threads - 1` workers,
+    /// spinning as `ECONGRASP_SPIN_US` says (default 2 ms) before they block.
     pub fn new(threads: usize) -> Self {
+        Self::with_spin(threads, spin_from_env())
+    }
+
+    /// [`new`](Self::new) with an explicit idle spin.
+    pub fn with_spin(threads: usize, spin: Duration) -> Self {
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
                 generation: 0,
@@ -79,6 +104,7 @@ impl ThreadPool {
             next: AtomicUsize::new(0),
             finished: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
+            spin,
         });
         let nworkers = threads.max(1) - 1;
         let workers = (0..nworkers)
@@ -150,7 +176,7 @@ impl ThreadPool {
             st.started
         };
         let t0 = Instant::now();
-        while sh.finished.load(Ordering::Acquire) < started && t0.elapsed() < SPIN {
+        while sh.finished.load(Ordering::Acquire) < started && t0.elapsed() < sh.spin {
             std::hint::spin_loop();
         }
         if sh.finished.load(Ordering::Acquire) < started {
@@ -172,7 +198,7 @@ fn worker(sh: &Shared) {
     let mut seen = 0u64;
     loop {
         let t0 = Instant::now();
-        while sh.generation.load(Ordering::Acquire) == seen && t0.elapsed() < SPIN {
+        while sh.generation.load(Ordering::Acquire) == seen && t0.elapsed() < sh.spin {
             for _ in 0..64 {
                 std::hint::spin_loop();
             }
@@ -277,6 +303,19 @@ mod tests {
             });
         }
         assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 20_000));
+    }
+
+    /// Without a spin every hand-off goes through the condvars (sleep, wake, join).
+    #[test]
+    fn pool_without_spin_blocks_and_wakes() {
+        let pool = ThreadPool::with_spin(3, Duration::ZERO);
+        let n = AtomicUsize::new(0);
+        for _ in 0..2_000 {
+            pool.run(7, &|i| {
+                n.fetch_add(i, Ordering::Relaxed);
+            });
+        }
+        assert_eq!(n.load(Ordering::Relaxed), 2_000 * 21);
     }
 
     #[test]
