@@ -475,7 +475,16 @@ pub fn run(a: Args) -> Result<()> {
         println!("{n:<28} {:>9.3} {:>9.3} {:>9.3}", s.p50, s.p90, s.p99);
     }
     println!();
-    println!("p99 / p50            {ratio:.3}");
+    // Nearest-rank p99 of fewer than 100 frames is the slowest frame.
+    let p99_note = if a.frames < 100 {
+        format!(
+            " (p99 of {} frames is the slowest; --frames 100 or more for a p99)",
+            a.frames
+        )
+    } else {
+        String::new()
+    };
+    println!("p99 / p50            {ratio:.3}{p99_note}");
     println!(
         "allocations / frame  {per_frame} ({n_alloc} in {} frames)",
         a.frames
