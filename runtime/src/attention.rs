@@ -167,49 +167,14 @@ fn attend_parallel(
     })
 }
 
-/// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj` rows
-/// are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs (`d`), on
-/// the widest vectors the CPU has (no FMA: bit-identical on every path).
-fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx512(proj, x, d, len, scores, ctx) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { attend_avx2(proj, x, d, len, scores, ctx) };
-        }
-    }
-    // SAFETY: plain arrays need no CPU feature.
-    unsafe { attend_body::<Scalar>(proj, x, d, len, scores, ctx) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn attend_avx512(
-    proj: &[f32],
-    x: &[f32],
-    d: usize,
-    len: usize,
-    scores: &mut [f32],
-    ctx: &mut [f32],
-) {
-    attend_body::<x86::Zmm>(proj, x, d, len, scores, ctx)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn attend_avx2(
-    proj: &[f32],
-    x: &[f32],
-    d: usize,
-    len: usize,
-    scores: &mut [f32],
-    ctx: &mut [f32],
-) {
-    attend_body::<x86::Ymm2>(proj, x, d, len, scores, ctx)
+widest_vectors! {
+    /// `ctx_i = Σ_j softmax_j(s_i·x_j) vo_j` within each sequence of `len` rows, where `proj`
+    /// rows are `[s, vo]` (`2d` wide, see [`Attention`]) and `x` rows the sequence's inputs
+    /// (`d`), on the widest vectors the CPU has (no FMA: bit-identical on every path).
+    fn attend(proj: &[f32], x: &[f32], d: usize, len: usize, scores: &mut [f32], ctx: &mut [f32])
+        = avx512 attend_body::<x86::Zmm>,
+          avx2 attend_body::<x86::Ymm2>,
+          portable attend_body::<Scalar>;
 }
 
 /// The attention loops over 16-lane vectors `V` (one zmm, two ymm, or an array): every lane
@@ -616,11 +581,34 @@ mod tests {
             let want = run(attend_body::<Scalar>);
             #[cfg(target_arch = "x86_64")]
             {
+                // The bodies `attend` dispatches to, compiled for their instruction sets.
+                #[target_feature(enable = "avx2")]
+                unsafe fn on_avx2(
+                    p: &[f32],
+                    x: &[f32],
+                    d: usize,
+                    l: usize,
+                    s: &mut [f32],
+                    c: &mut [f32],
+                ) {
+                    attend_body::<x86::Ymm2>(p, x, d, l, s, c)
+                }
+                #[target_feature(enable = "avx512f")]
+                unsafe fn on_avx512(
+                    p: &[f32],
+                    x: &[f32],
+                    d: usize,
+                    l: usize,
+                    s: &mut [f32],
+                    c: &mut [f32],
+                ) {
+                    attend_body::<x86::Zmm>(p, x, d, l, s, c)
+                }
                 if std::is_x86_feature_detected!("avx2") {
-                    assert_eq!(run(attend_avx2), want, "avx2 d {d} len {len}");
+                    assert_eq!(run(on_avx2), want, "avx2 d {d} len {len}");
                 }
                 if std::is_x86_feature_detected!("avx512f") {
-                    assert_eq!(run(attend_avx512), want, "avx512 d {d} len {len}");
+                    assert_eq!(run(on_avx512), want, "avx512 d {d} len {len}");
                 }
             }
         }
