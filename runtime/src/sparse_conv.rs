@@ -6,7 +6,7 @@
 
 use crate::kernel_map::KernelMap;
 use crate::kernels::pool::{SharedMut, ThreadPool};
-use crate::kernels::{PackedMatrix, QuantBuf, Weights};
+use crate::kernels::{PackedMatrix, QuantBuf, Weights, PAR_MIN_FLOPS};
 use crate::model_format::{FormatError, LayerKind, LayerSpec};
 
 /// Pairs per kernel call (keeps each call's output rows in cache).
@@ -294,8 +294,8 @@ fn block_rows(cout: usize) -> usize {
     ((256 << 10) / (4 * cout.max(1))).max(64)
 }
 
-/// Runs `f` on the kernels' global pool when a convolution of `flops` is worth splitting, else
-/// on the calling thread alone.
+/// Runs `f` on the kernels' global pool when a convolution of `flops` is worth splitting
+/// ([`PAR_MIN_FLOPS`], the kernels' own threshold), else on the calling thread alone.
 fn with_pool<R>(flops: u64, f: impl FnOnce(Option<&ThreadPool>) -> R) -> R {
     if flops < PAR_MIN_FLOPS {
         f(None)
@@ -303,9 +303,6 @@ fn with_pool<R>(flops: u64, f: impl FnOnce(Option<&ThreadPool>) -> R) -> R {
         crate::kernels::with_global_pool(f)
     }
 }
-
-/// Convolutions below this many flops run on the calling thread (a dispatch costs a few µs).
-const PAR_MIN_FLOPS: u64 = 1 << 22;
 
 /// Checks a sparse layer's weight `[kvol, cin, cout]` (int8 scales `[cout]` shared by all
 /// offsets, or `[kvol, cout]`) and bias `[cout]`.

@@ -240,8 +240,9 @@ pub fn gemm_flops(m: usize, k: usize, n: usize) -> u64 {
 /// 0 = not set: use `ECONGRASP_THREADS` or the available parallelism.
 static THREADS: AtomicUsize = AtomicUsize::new(0);
 static POOL: Mutex<Option<ThreadPool>> = Mutex::new(None);
-/// Products below this many flops run on the calling thread (waking a worker costs µs).
-const PAR_MIN_FLOPS: u64 = 1 << 22;
+/// Products (and sparse convolutions) below this many flops run on the calling thread (waking
+/// a worker costs µs).
+pub(crate) const PAR_MIN_FLOPS: u64 = 1 << 22;
 
 /// Sets how many threads large products use (1 = single-threaded). The global pool is rebuilt
 /// on the next large product.
