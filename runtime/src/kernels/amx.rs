@@ -269,10 +269,6 @@ impl I8Kernel for AmxI8 {
         super::avx512::quantize512(x, n, inv, 0, dst, padded)
     }
 
-    unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
-        super::avx512::load_row512(src, n, dst, padded, 0)
-    }
-
     unsafe fn load_rows(
         src: &[*const u8; MAX_MR],
         mr: usize,

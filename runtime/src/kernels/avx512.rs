@@ -206,9 +206,6 @@ impl I8Kernel for Avx512Vnni {
     unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
         quantize512(x, n, inv, 0x80, dst, padded)
     }
-    unsafe fn load_row(src: *const u8, n: usize, dst: *mut u8, padded: usize) {
-        load_row512(src, n, dst, padded, 0x80)
-    }
     unsafe fn load_rows(
         src: &[*const u8; MAX_MR],
         mr: usize,
