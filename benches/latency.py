@@ -13,6 +13,12 @@ time) for later reading.
 Each run measures 100 frames by default: the bench's p99 is nearest-rank, so with fewer than 100
 frames it is the slowest frame. One unrecorded run comes first (--warmup-runs), because the first
 process after an idle spell on a virtual machine runs slower than the rest.
+
+Each run also passes `--host-probe`: before every frame the bench times a fixed vector workload
+(about 1 ms, no memory traffic) on every thread. Its p99/p50 is the host's own jitter in that run,
+and the table counts the slow frames (over 1.3 × the run's p50) that had a slow probe (over
+1.15 × its median) just before or after them: those frames were slowed by the CPU under the
+process, not by its own work. `--no-host-probe` leaves the probe out.
 """
 import statistics
 import argparse
@@ -29,7 +35,7 @@ def bench(args, model, kernel, threads):
            "--input", os.path.join(args.data, "depth.png"), "--intrinsics", INTRINSICS,
            "--workspace-mask", os.path.join(args.data, "workspace_mask.png"),
            "--frames", str(args.frames), "--warmup", "2", "--all-seeds",
-           "--threads", str(threads), "--json"]
+           "--threads", str(threads), "--json"] + (["--host-probe"] if args.host_probe else [])
     env = dict(os.environ, ECONGRASP_KERNEL=kernel)
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
     return json.loads(out)
@@ -47,6 +53,8 @@ def main():
     p.add_argument("--warmup-runs", type=int, default=1, help="unrecorded runs of the first config")
     p.add_argument("--out", default="latency.jsonl")
     p.add_argument("--svg", help="also draw every run's frame times (wall and CPU) into this SVG file")
+    p.add_argument("--no-host-probe", dest="host_probe", action="store_false",
+                   help="do not time the bench's host probe between frames (see slow_frames)")
     args = p.parse_args()
     configs = []
     for m in args.model:
@@ -69,15 +77,19 @@ def main():
                 print(f"round {r + 1}: {os.path.basename(c[0])} {d['kernel_path']} {c[2]}t "
                       f"p50 {d['total_ms']['p50']:.1f} ms (load {d['loadavg'][0]:.2f})", file=sys.stderr)
     print("| model | kernels | threads | p50 ms, per round | p50 median | p99/p50, per round | "
-          "rounds p99 ≤ 1.3×p50 | peak RSS MB | limit MB | allocations/frame | load (1 min) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "rounds p99 ≤ 1.3×p50 | probe p99/p50, per round | slow frames: with a slow probe | "
+          "peak RSS MB | limit MB | allocations/frame | load (1 min) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for (m, _, t), ds in runs.items():
-        print("| %s | %s | %d | %s | %.1f | %s | %d / %d | %.1f | %.1f | %d | %s |" % (
+        slow = [slow_frames(d) for d in ds]
+        print("| %s | %s | %d | %s | %.1f | %s | %d / %d | %s | %s | %.1f | %.1f | %d | %s |" % (
             os.path.basename(m), ds[0]["kernel_path"], t,
             " / ".join("%.1f" % d["total_ms"]["p50"] for d in ds),
             statistics.median(d["total_ms"]["p50"] for d in ds),
             " / ".join("%.2f" % d["p99_over_p50"] for d in ds),
             sum(d["p99_over_p50"] <= 1.3 for d in ds), len(ds),
+            " / ".join("%.2f" % probe_ratio(d) for d in ds) if args.host_probe else "–",
+            "%d: %d" % (sum(a for a, _ in slow), sum(b for _, b in slow)) if args.host_probe else "–",
             max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
             max(d["allocations_per_frame"] for d in ds),
             " ".join("%.2f" % d["loadavg"][0] for d in ds)))
@@ -86,9 +98,30 @@ def main():
             f.write(frames_svg(runs))
 
 
+def probe_ratio(d):
+    """p99 / p50 of the run's host probe (nearest rank, as the bench's own percentiles)."""
+    s = d["probe_summary_ms"]
+    return s["p99"] / s["p50"]
+
+
+def slow_frames(d, frame_factor=1.3, probe_factor=1.15):
+    """(frames slower than frame_factor × the run's p50, how many of them had a probe slower than
+    probe_factor × the probe's p50 right before or right after them). The probe is a fixed
+    vector workload with no memory traffic: when it is slow too, the CPU under the process was
+    slow, not the frame's own work."""
+    f, p = d["frame_ms"], d["probe_ms"]
+    if not p:
+        return 0, 0
+    p50, q50 = d["total_ms"]["p50"], statistics.median(p)
+    slow = [i for i, v in enumerate(f) if v > frame_factor * p50]
+    near = lambda i: max(p[i], p[i + 1] if i + 1 < len(p) else p[i])
+    return len(slow), sum(near(i) > probe_factor * q50 for i in slow)
+
+
 def frames_svg(runs):
     """One panel per configuration: each round's frame times in order (wall solid, the process's
-    CPU time per thread dashed), on a shared millisecond axis per panel, with the p50 target
+    CPU time per thread dashed, the host probe before each frame as dots, scaled so that its
+    median is the round's p50), on a shared millisecond axis per panel, with the p50 target
     ratio line at 1.3 × the median p50. Plain SVG, so no plotting library is needed."""
     w, h, pad = 900, 170, 40
     colours = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"]
@@ -102,7 +135,7 @@ def frames_svg(runs):
         y = lambda v: y0 + h - v / top * h
         parts = [f'<text x="60" y="{y0 - 8}" font-size="13">{os.path.basename(m)} · '
                  f'{ds[0]["kernel_path"]} · {t} thread(s) · median p50 {med:.1f} ms · '
-                 f'dashed: CPU time / threads</text>',
+                 f'dashed: CPU time / threads · dots: host probe, scaled to the p50</text>',
                  f'<rect x="60" y="{y0}" width="{w - 80}" height="{h}" fill="none" stroke="#999"/>']
         for v in (med, 1.3 * med):
             parts.append(f'<line x1="60" x2="{w - 20}" y1="{y(v):.1f}" y2="{y(v):.1f}" '
@@ -115,6 +148,12 @@ def frames_svg(runs):
             parts.append(f'<polyline points="{wall}" fill="none" stroke="{c}" stroke-width="1"/>')
             parts.append(f'<polyline points="{cpu}" fill="none" stroke="{c}" stroke-width="1" '
                          f'stroke-dasharray="3,2" opacity="0.6"/>')
+            if d.get("probe_ms"):
+                # The probe scaled so that its median sits on the run's p50: a host slowdown
+                # lifts both lines together.
+                k = d["total_ms"]["p50"] / statistics.median(d["probe_ms"])
+                parts.extend(f'<circle cx="{x(i):.1f}" cy="{y(min(v * k, top)):.1f}" r="1.3" '
+                             f'fill="{c}"/>' for i, v in enumerate(d["probe_ms"]))
         panels.append("\n".join(parts))
     total = len(runs) * (h + pad) + pad
     return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{total}" '

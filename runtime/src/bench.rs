@@ -529,6 +529,48 @@ pub fn time_backbone(
     })
 }
 
+/// Multiply-add steps of one [`host_probe`] task: about 1 ms on one AVX-512 core of the
+/// development machine.
+pub const PROBE_STEPS: u32 = 200_000;
+
+/// `steps` rounds of `x = x·m + b` over 256 floats (16 vectors of 16): enough independent
+/// chains to keep the vector units busy, 1 KB of stack, the same instructions every call.
+#[inline(always)]
+fn probe_body(steps: u32, seed: f32) -> f32 {
+    let mut acc = [seed; 256];
+    let (m, b) = (1.0 - 1e-7 * seed, 1e-7 * seed);
+    for _ in 0..steps {
+        for v in acc.iter_mut() {
+            *v = *v * m + b;
+        }
+    }
+    acc.iter().sum()
+}
+
+widest_vectors! {
+    fn probe_kernel(steps: u32, seed: f32) -> f32 = probe_body;
+}
+
+/// The host's own jitter, for reading a benchmark's tail: a fixed vector workload
+/// ([`PROBE_STEPS`]) run at once on every configured thread, returning the slowest thread's
+/// time in milliseconds. It touches only its stack and allocates nothing, so its time varies only
+/// with the CPU under it: a virtual CPU shared with another tenant, a sibling hyperthread
+/// busy with vector work, a clock change. Run between frames, a slow probe next to a slow
+/// frame says the host, not the engine, was slow.
+pub fn host_probe() -> f64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let slowest = AtomicU64::new(0);
+    crate::kernels::run_tasks(crate::kernels::threads(), &|t| {
+        let t0 = std::time::Instant::now();
+        std::hint::black_box(probe_kernel(
+            PROBE_STEPS,
+            std::hint::black_box(1.0 + t as f32),
+        ));
+        slowest.fetch_max(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    });
+    slowest.into_inner() as f64 / 1e6
+}
+
 /// `.npy` v1.0 bytes of a C-order little-endian int32 `[n, 3]` array (voxel coordinates).
 pub fn npy_coords_bytes(coords: &[[i32; 3]]) -> Vec<u8> {
     let mut h = format!(

@@ -1997,7 +1997,9 @@ mod bench {
     fn bench_reports_stages_without_allocating() {
         for quant in [Quantization::F32, Quantization::Int8PerChannel] {
             let model = small_model_file(quant, "stages");
-            let v = bench_json(&[
+            // The host probe on one of the two runs: it must not allocate either.
+            let probe = quant == Quantization::Int8PerChannel;
+            let mut args = vec![
                 "--model",
                 model.to_str().unwrap(),
                 "--frames",
@@ -2009,7 +2011,11 @@ mod bench {
                 "--collision",
                 "--threads",
                 "2",
-            ]);
+            ];
+            if probe {
+                args.push("--host-probe");
+            }
+            let v = bench_json(&args);
             assert_eq!(v["allocations_per_frame"].as_f64(), Some(0.0), "{v}");
             assert_eq!(v["allocations_total"].as_u64(), Some(0));
             assert_eq!(v["quantization"], quant.as_str());
@@ -2052,6 +2058,11 @@ mod bench {
             let max = wall.iter().map(|x| x.as_f64().unwrap()).fold(0.0, f64::max);
             assert_eq!(max, finite(total, "max"));
             assert!(cpu.iter().all(|x| x.as_f64().is_some_and(|c| c > 0.0)));
+            // One probe time per measured frame with --host-probe, none without.
+            let probes = v["probe_ms"].as_array().unwrap();
+            assert_eq!(probes.len(), if probe { 4 } else { 0 });
+            assert!(probes.iter().all(|x| x.as_f64().is_some_and(|p| p > 0.0)));
+            assert_eq!(v["probe_summary_ms"].is_null(), !probe, "{v}");
             assert!(finite(&v, "gflop_per_frame") > 0.0);
             assert!(finite(&v, "gflops_achieved") > 0.0);
             assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);

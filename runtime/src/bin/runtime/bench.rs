@@ -80,6 +80,11 @@ pub struct Args {
     /// report each layer's output error and the decoded grasps' agreement.
     #[arg(long)]
     pub compare_int8: bool,
+    /// Before each measured frame, time a fixed in-register vector workload on every thread
+    /// (about 1 ms, untimed by the frame): the host's own jitter, so that a slow frame next to
+    /// a slow probe reads as a slow host (`probe_ms` in the JSON).
+    #[arg(long)]
+    pub host_probe: bool,
     /// Print JSON (for scripts) instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -240,6 +245,8 @@ struct Record {
     /// shows up as CPU time, though).
     wall: Vec<f64>,
     cpu: Vec<f64>,
+    /// `--host-probe`: the probe's time before each frame, in frame order.
+    probe: Vec<f64>,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -299,6 +306,7 @@ pub fn run(a: Args) -> Result<()> {
         stages: names.iter().map(|_| Vec::with_capacity(a.frames)).collect(),
         wall: Vec::with_capacity(a.frames),
         cpu: Vec::with_capacity(a.frames),
+        probe: Vec::with_capacity(if a.host_probe { a.frames } else { 0 }),
     };
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
 
@@ -361,6 +369,9 @@ pub fn run(a: Args) -> Result<()> {
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     for _ in 0..a.frames {
+        if a.host_probe {
+            rec.probe.push(bench::host_probe());
+        }
         one(&mut engine, Some(&mut rec))?;
     }
     COUNTING.store(false, Ordering::SeqCst);
@@ -385,6 +396,7 @@ pub fn run(a: Args) -> Result<()> {
         0.0
     };
     let per_frame = n_alloc as f64 / a.frames as f64;
+    let probe = a.host_probe.then(|| Summary::of(&mut rec.probe.clone()));
 
     if a.json {
         let stages: Vec<_> = names
@@ -418,6 +430,8 @@ pub fn run(a: Args) -> Result<()> {
             "p99_over_p50": ratio,
             "frame_ms": rec.wall,
             "frame_cpu_ms": rec.cpu,
+            "probe_ms": rec.probe,
+            "probe_summary_ms": probe,
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
@@ -485,6 +499,13 @@ pub fn run(a: Args) -> Result<()> {
         String::new()
     };
     println!("p99 / p50            {ratio:.3}{p99_note}");
+    if let Some(p) = probe {
+        println!(
+            "host probe           p50 {:.3} ms, p99 / p50 {:.3} (the CPU's own jitter between frames)",
+            p.p50,
+            p.p99 / p.p50
+        );
+    }
     println!(
         "allocations / frame  {per_frame} ({n_alloc} in {} frames)",
         a.frames
