@@ -69,6 +69,7 @@ pub mod input;
 pub mod ipc;
 pub mod kernel_map;
 pub mod kernels;
+pub mod memory_lock;
 pub mod model_format;
 pub mod nms;
 pub mod nn;

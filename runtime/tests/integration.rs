@@ -1993,6 +1993,29 @@ mod bench {
         x
     }
 
+    /// `--lock-memory` either locks (the bench then still allocates nothing per frame and stays
+    /// within its RSS limit: pages are locked as touched, not all at once) or, without the
+    /// privilege, fails at start with the reason and the limit to raise.
+    #[test]
+    fn bench_locks_memory_or_says_why_not() {
+        let model = small_model_file(Quantization::Int8PerChannel, "lock");
+        let out = Command::new(env!("CARGO_BIN_EXE_runtime"))
+            .args(["bench", "--model", model.to_str().unwrap()])
+            .args(["--frames", "3", "--warmup", "1", "--lock-memory", "--json"])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        if !out.status.success() {
+            assert!(stderr.contains("ulimit -l"), "{stderr}");
+            return;
+        }
+        let v: serde_json::Value =
+            serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        assert!(v["locked_mappings_bytes"].as_u64().unwrap() > 0, "{v}");
+        assert_eq!(v["allocations_per_frame"].as_f64(), Some(0.0));
+        assert_eq!(v["rss_within_limit"], true, "{v}");
+    }
+
     #[test]
     fn bench_reports_stages_without_allocating() {
         for quant in [Quantization::F32, Quantization::Int8PerChannel] {

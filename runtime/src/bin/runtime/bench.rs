@@ -85,6 +85,10 @@ pub struct Args {
     /// a slow probe reads as a slow host (`probe_ms` in the JSON).
     #[arg(long)]
     pub host_probe: bool,
+    /// Lock the process's memory in RAM (mlockall) once the engine is built, as `serve
+    /// --lock-memory` does (`locked_mappings_bytes` in the JSON).
+    #[arg(long)]
+    pub lock_memory: bool,
     /// Print JSON (for scripts) instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -269,6 +273,9 @@ pub fn run(a: Args) -> Result<()> {
     }
     let opts = a.detect.options();
     let mut engine = Engine::new(&model, Capacities::for_model(&model), opts)?;
+    if a.lock_memory {
+        econgrasp_runtime::memory_lock::lock_all()?;
+    }
     // A depth frame goes to the engine as it is (its conversion is part of the engine's input
     // stage) unless it has more pixels than the engine takes; then it is converted first, timed
     // on its own.
@@ -435,6 +442,7 @@ pub fn run(a: Args) -> Result<()> {
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
+            "locked_mappings_bytes": econgrasp_runtime::memory_lock::locked_bytes(),
             "rss_limit_bytes": rss_limit,
             "rss_within_limit": rss <= rss_limit,
             "gflop_per_frame": gflop,
@@ -516,6 +524,9 @@ pub fn run(a: Args) -> Result<()> {
         rss_limit as f64 / 1e6,
         if rss <= rss_limit { "ok" } else { "over" }
     );
+    if a.lock_memory {
+        println!("memory locked        yes (mlockall: each page stays in RAM once touched)");
+    }
     println!("work                 {gflop:.3} GFLOP / frame, {gflops:.1} GFLOP/s at p50");
     Ok(())
 }

@@ -27,6 +27,7 @@ use econgrasp_runtime::input::{self, Intrinsics};
 use econgrasp_runtime::ipc::{
     self, DepthFrame, GraspFrame, InputKind, PointCloudFrame, Wake, MAX_FRAME_GRASPS,
 };
+use econgrasp_runtime::memory_lock;
 use econgrasp_runtime::model_format::Model;
 
 #[derive(clap::Args)]
@@ -47,6 +48,11 @@ pub struct Args {
     detect: DetectFlags,
     #[command(flatten)]
     wake: ipc::WakeFlags,
+    /// Lock the process's memory in RAM (mlockall) before serving, so that no frame waits for a
+    /// page the kernel swapped or reclaimed; needs CAP_IPC_LOCK or `ulimit -l` above the
+    /// process's size.
+    #[arg(long)]
+    lock_memory: bool,
     /// Stop after this many frames (default: serve until SIGINT/SIGTERM).
     #[arg(long)]
     max_frames: Option<u64>,
@@ -110,6 +116,11 @@ pub fn run(a: Args) -> Result<()> {
         ),
         InputKind::Cloud => None,
     };
+    if a.lock_memory {
+        // After the engine, the ports and their shared-memory samples exist: all of it is
+        // faulted in and locked now, the pool's threads when they start.
+        memory_lock::lock_all()?;
+    }
     eprintln!("serving {input_name} -> {grasp_name}");
 
     let (mut waiter, _qos) = a.wake.start(&listener)?;
