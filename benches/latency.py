@@ -14,11 +14,13 @@ Each run measures 100 frames by default: the bench's p99 is nearest-rank, so wit
 frames it is the slowest frame. One unrecorded run comes first (--warmup-runs), because the first
 process after an idle spell on a virtual machine runs slower than the rest.
 
-Each run also passes `--host-probe`: before every frame the bench times a fixed vector workload
-(about 1 ms, no memory traffic) on every thread. Its p99/p50 is the host's own jitter in that run,
-and the table counts the slow frames (over 1.3 × the run's p50) that had a slow probe (over
-1.15 × its median) just before or after them: those frames were slowed by the CPU under the
-process, not by its own work. `--no-host-probe` leaves the probe out.
+Each run also passes `--host-probe`: before every frame the bench times two fixed workloads on
+every thread (about 1 ms each, no memory traffic), vector multiply-adds and a scalar dependency
+chain. Their p99/p50 is the host's own jitter in that run, and the table counts the slow frames
+(over 1.3 × the run's p50) that had a slow probe (over 1.15 × its median) just before or after
+them: those frames were slowed by the CPU under the process, not by their own work. A slow
+vector probe with a steady scalar one points at a sibling hyperthread busy with vector work; both
+slow, at a CPU taken away or clocked down. `--no-host-probe` leaves the probes out.
 """
 import statistics
 import argparse
@@ -77,7 +79,8 @@ def main():
                 print(f"round {r + 1}: {os.path.basename(c[0])} {d['kernel_path']} {c[2]}t "
                       f"p50 {d['total_ms']['p50']:.1f} ms (load {d['loadavg'][0]:.2f})", file=sys.stderr)
     print("| model | kernels | threads | p50 ms, per round | p50 median | p99/p50, per round | "
-          "rounds p99 ≤ 1.3×p50 | probe p99/p50, per round | slow frames: with a slow probe | "
+          "rounds p99 ≤ 1.3×p50 | probe p99/p50 vector, scalar, per round | "
+          "slow frames: with a slow probe (vector, scalar) | "
           "peak RSS MB | limit MB | allocations/frame | load (1 min) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for (m, _, t), ds in runs.items():
@@ -88,8 +91,9 @@ def main():
             statistics.median(d["total_ms"]["p50"] for d in ds),
             " / ".join("%.2f" % d["p99_over_p50"] for d in ds),
             sum(d["p99_over_p50"] <= 1.3 for d in ds), len(ds),
-            " / ".join("%.2f" % probe_ratio(d) for d in ds) if args.host_probe else "–",
-            "%d: %d" % (sum(a for a, _ in slow), sum(b for _, b in slow)) if args.host_probe else "–",
+            " / ".join("%.2f, %.2f" % (probe_ratio(d, "probe"), probe_ratio(d, "probe_scalar"))
+                       for d in ds) if args.host_probe else "–",
+            "%d: %d, %d" % tuple(sum(x[j] for x in slow) for j in range(3)) if args.host_probe else "–",
             max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
             max(d["allocations_per_frame"] for d in ds),
             " ".join("%.2f" % d["loadavg"][0] for d in ds)))
@@ -98,24 +102,28 @@ def main():
             f.write(frames_svg(runs))
 
 
-def probe_ratio(d):
-    """p99 / p50 of the run's host probe (nearest rank, as the bench's own percentiles)."""
-    s = d["probe_summary_ms"]
+def probe_ratio(d, part):
+    """p99 / p50 of one part of the run's host probe (nearest rank, as the bench's own)."""
+    s = d[part + "_summary_ms"]
     return s["p99"] / s["p50"]
 
 
 def slow_frames(d, frame_factor=1.3, probe_factor=1.15):
-    """(frames slower than frame_factor × the run's p50, how many of them had a probe slower than
-    probe_factor × the probe's p50 right before or right after them). The probe is a fixed
-    vector workload with no memory traffic: when it is slow too, the CPU under the process was
-    slow, not the frame's own work."""
-    f, p = d["frame_ms"], d["probe_ms"]
-    if not p:
-        return 0, 0
-    p50, q50 = d["total_ms"]["p50"], statistics.median(p)
+    """(frames slower than frame_factor × the run's p50, how many of them had a vector probe,
+    and how many a scalar probe, slower than probe_factor × its median right before or right
+    after them). The probes are fixed workloads with no memory traffic: when one is slow too,
+    the CPU under the process was slow, not the frame's own work."""
+    f = d["frame_ms"]
+    if not d.get("probe_ms"):
+        return 0, 0, 0
+    p50 = d["total_ms"]["p50"]
     slow = [i for i, v in enumerate(f) if v > frame_factor * p50]
-    near = lambda i: max(p[i], p[i + 1] if i + 1 < len(p) else p[i])
-    return len(slow), sum(near(i) > probe_factor * q50 for i in slow)
+
+    def with_slow(p):
+        q50 = statistics.median(p)
+        near = lambda i: max(p[i], p[i + 1] if i + 1 < len(p) else p[i])
+        return sum(near(i) > probe_factor * q50 for i in slow)
+    return len(slow), with_slow(d["probe_ms"]), with_slow(d["probe_scalar_ms"])
 
 
 def frames_svg(runs):

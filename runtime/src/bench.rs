@@ -532,6 +532,8 @@ pub fn time_backbone(
 /// Multiply-add steps of one [`host_probe`] task: about 1 ms on one AVX-512 core of the
 /// development machine.
 pub const PROBE_STEPS: u32 = 200_000;
+/// Steps of its scalar chain: about 1 ms there too.
+pub const PROBE_SCALAR_STEPS: u32 = 500_000;
 
 /// `steps` rounds of `x = x·m + b` over 256 floats (16 vectors of 16): enough independent
 /// chains to keep the vector units busy, 1 KB of stack, the same instructions every call.
@@ -551,24 +553,55 @@ widest_vectors! {
     fn probe_kernel(steps: u32, seed: f32) -> f32 = probe_body;
 }
 
-/// The host's own jitter, for reading a benchmark's tail: a fixed vector workload
-/// ([`PROBE_STEPS`]) run at once on every configured thread, returning the slowest thread's
-/// time in milliseconds. It touches only its stack and allocates nothing, so its time varies only
-/// with the CPU under it: a virtual CPU shared with another tenant, a sibling hyperthread
-/// busy with vector work, a clock change. Run between frames, a slow probe next to a slow
-/// frame says the host, not the engine, was slow.
-pub fn host_probe() -> f64 {
+/// `steps` xorshift steps, each depending on the last: latency-bound scalar work, which a
+/// sibling hyperthread's vector load barely slows but a stolen or slowed-down CPU does.
+fn probe_scalar(steps: u32, seed: u64) -> u64 {
+    let mut x = seed | 1;
+    for _ in 0..steps {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+    }
+    x
+}
+
+/// One [`host_probe`]: the slowest thread's time of each part, milliseconds.
+#[derive(Debug, Clone, Copy)]
+pub struct HostProbe {
+    /// Vector multiply-adds ([`PROBE_STEPS`]).
+    pub vector_ms: f64,
+    /// The scalar chain ([`PROBE_SCALAR_STEPS`]).
+    pub scalar_ms: f64,
+}
+
+/// The host's own jitter, for reading a benchmark's tail: two fixed workloads run at once on
+/// every configured thread, a vector one that keeps the vector units busy and a scalar
+/// dependency chain. Both touch only their stack and allocate nothing, so their times vary
+/// only with the CPU under them. A virtual CPU that the host takes away, or a lower clock,
+/// slows both; a sibling hyperthread busy with another tenant's vector work slows the vector
+/// part only. Run between frames, a slow probe next to a slow frame says the host, not the
+/// engine, was slow.
+pub fn host_probe() -> HostProbe {
     use std::sync::atomic::{AtomicU64, Ordering};
-    let slowest = AtomicU64::new(0);
+    let (vector, scalar) = (AtomicU64::new(0), AtomicU64::new(0));
     crate::kernels::run_tasks(crate::kernels::threads(), &|t| {
         let t0 = std::time::Instant::now();
         std::hint::black_box(probe_kernel(
             PROBE_STEPS,
             std::hint::black_box(1.0 + t as f32),
         ));
-        slowest.fetch_max(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        let t1 = std::time::Instant::now();
+        std::hint::black_box(probe_scalar(
+            PROBE_SCALAR_STEPS,
+            std::hint::black_box(t as u64),
+        ));
+        vector.fetch_max((t1 - t0).as_nanos() as u64, Ordering::Relaxed);
+        scalar.fetch_max(t1.elapsed().as_nanos() as u64, Ordering::Relaxed);
     });
-    slowest.into_inner() as f64 / 1e6
+    HostProbe {
+        vector_ms: vector.into_inner() as f64 / 1e6,
+        scalar_ms: scalar.into_inner() as f64 / 1e6,
+    }
 }
 
 /// `.npy` v1.0 bytes of a C-order little-endian int32 `[n, 3]` array (voxel coordinates).

@@ -2082,10 +2082,13 @@ mod bench {
             assert_eq!(max, finite(total, "max"));
             assert!(cpu.iter().all(|x| x.as_f64().is_some_and(|c| c > 0.0)));
             // One probe time per measured frame with --host-probe, none without.
-            let probes = v["probe_ms"].as_array().unwrap();
-            assert_eq!(probes.len(), if probe { 4 } else { 0 });
-            assert!(probes.iter().all(|x| x.as_f64().is_some_and(|p| p > 0.0)));
+            for key in ["probe_ms", "probe_scalar_ms"] {
+                let probes = v[key].as_array().unwrap();
+                assert_eq!(probes.len(), if probe { 4 } else { 0 });
+                assert!(probes.iter().all(|x| x.as_f64().is_some_and(|p| p > 0.0)));
+            }
             assert_eq!(v["probe_summary_ms"].is_null(), !probe, "{v}");
+            assert_eq!(v["probe_scalar_summary_ms"].is_null(), !probe, "{v}");
             assert!(finite(&v, "gflop_per_frame") > 0.0);
             assert!(finite(&v, "gflops_achieved") > 0.0);
             assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);

@@ -80,9 +80,10 @@ pub struct Args {
     /// report each layer's output error and the decoded grasps' agreement.
     #[arg(long)]
     pub compare_int8: bool,
-    /// Before each measured frame, time a fixed in-register vector workload on every thread
-    /// (about 1 ms, untimed by the frame): the host's own jitter, so that a slow frame next to
-    /// a slow probe reads as a slow host (`probe_ms` in the JSON).
+    /// Before each measured frame, time two fixed workloads on every thread, vector multiply-adds
+    /// and a scalar dependency chain (about 1 ms each, outside the frame's time): the host's own
+    /// jitter, so that a slow frame next to a slow probe reads as a slow host (`probe_ms`,
+    /// `probe_scalar_ms` in the JSON).
     #[arg(long)]
     pub host_probe: bool,
     /// Lock the process's memory in RAM (mlockall) once the engine is built, as `serve
@@ -249,8 +250,9 @@ struct Record {
     /// shows up as CPU time, though).
     wall: Vec<f64>,
     cpu: Vec<f64>,
-    /// `--host-probe`: the probe's time before each frame, in frame order.
+    /// `--host-probe`: the probe's vector and scalar times before each frame, in frame order.
     probe: Vec<f64>,
+    probe_scalar: Vec<f64>,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -314,6 +316,7 @@ pub fn run(a: Args) -> Result<()> {
         wall: Vec::with_capacity(a.frames),
         cpu: Vec::with_capacity(a.frames),
         probe: Vec::with_capacity(if a.host_probe { a.frames } else { 0 }),
+        probe_scalar: Vec::with_capacity(if a.host_probe { a.frames } else { 0 }),
     };
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
 
@@ -377,7 +380,9 @@ pub fn run(a: Args) -> Result<()> {
     COUNTING.store(true, Ordering::SeqCst);
     for _ in 0..a.frames {
         if a.host_probe {
-            rec.probe.push(bench::host_probe());
+            let p = bench::host_probe();
+            rec.probe.push(p.vector_ms);
+            rec.probe_scalar.push(p.scalar_ms);
         }
         one(&mut engine, Some(&mut rec))?;
     }
@@ -404,6 +409,9 @@ pub fn run(a: Args) -> Result<()> {
     };
     let per_frame = n_alloc as f64 / a.frames as f64;
     let probe = a.host_probe.then(|| Summary::of(&mut rec.probe.clone()));
+    let probe_scalar = a
+        .host_probe
+        .then(|| Summary::of(&mut rec.probe_scalar.clone()));
 
     if a.json {
         let stages: Vec<_> = names
@@ -439,6 +447,8 @@ pub fn run(a: Args) -> Result<()> {
             "frame_cpu_ms": rec.cpu,
             "probe_ms": rec.probe,
             "probe_summary_ms": probe,
+            "probe_scalar_ms": rec.probe_scalar,
+            "probe_scalar_summary_ms": probe_scalar,
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
@@ -507,11 +517,14 @@ pub fn run(a: Args) -> Result<()> {
         String::new()
     };
     println!("p99 / p50            {ratio:.3}{p99_note}");
-    if let Some(p) = probe {
+    if let (Some(v), Some(s)) = (probe, probe_scalar) {
         println!(
-            "host probe           p50 {:.3} ms, p99 / p50 {:.3} (the CPU's own jitter between frames)",
-            p.p50,
-            p.p99 / p.p50
+            "host probe           vector p50 {:.3} ms, p99 / p50 {:.3}; scalar p50 {:.3} ms, p99 / p50 {:.3} \
+             (the CPU's own jitter between frames)",
+            v.p50,
+            v.p99 / v.p50,
+            s.p50,
+            s.p99 / s.p50
         );
     }
     println!(
