@@ -97,6 +97,9 @@ def main():
             max(d["peak_rss_bytes"] for d in ds) / 1e6, ds[0]["rss_limit_bytes"] / 1e6,
             max(d["allocations_per_frame"] for d in ds),
             " ".join("%.2f" % d["loadavg"][0] for d in ds)))
+    if args.host_probe:
+        print()
+        print(quiet_rounds(runs))
     if args.svg:
         with open(args.svg, "w") as f:
             f.write(frames_svg(runs))
@@ -106,6 +109,18 @@ def probe_ratio(d, part):
     """p99 / p50 of one part of the run's host probe (nearest rank, as the bench's own)."""
     s = d[part + "_summary_ms"]
     return s["p99"] / s["p50"]
+
+
+def quiet_rounds(runs, quiet=1.15, target=1.3):
+    """One line: of all runs, how many had a quiet host (both probe parts' p99/p50 ≤ quiet) and
+    how many of those met p99 ≤ target × p50, against the same count for the other runs."""
+    q = [d for ds in runs.values() for d in ds
+         if max(probe_ratio(d, "probe"), probe_ratio(d, "probe_scalar")) <= quiet]
+    n = [d for ds in runs.values() for d in ds
+         if max(probe_ratio(d, "probe"), probe_ratio(d, "probe_scalar")) > quiet]
+    met = lambda ds: sum(d["p99_over_p50"] <= target for d in ds)
+    return (f"Runs with a quiet host (both probes' p99/p50 ≤ {quiet}): {len(q)}, of which {met(q)} "
+            f"met p99 ≤ {target} × p50; the other {len(n)} runs: {met(n)} met it.")
 
 
 def slow_frames(d, frame_factor=1.3, probe_factor=1.15):
