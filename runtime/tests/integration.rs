@@ -1993,6 +1993,35 @@ mod bench {
         x
     }
 
+    /// `runtime probe` times its fixed workloads back to back and reports both parts; a
+    /// meaningless duration is refused with the reason.
+    #[test]
+    fn probe_reports_the_hosts_jitter() {
+        let run = |args: &[&str]| {
+            Command::new(env!("CARGO_BIN_EXE_runtime"))
+                .arg("probe")
+                .args(args)
+                .output()
+                .unwrap()
+        };
+        let out = run(&["--seconds", "0.2", "--threads", "1", "--json"]);
+        assert!(out.status.success(), "{out:?}");
+        let v: serde_json::Value =
+            serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        let n = v["probes"].as_u64().unwrap();
+        assert!(n > 0, "{v}");
+        for part in ["vector", "scalar"] {
+            assert_eq!(v[format!("{part}_ms")].as_array().unwrap().len() as u64, n);
+            assert!(finite(&v[part]["summary_ms"], "p50") > 0.0);
+            assert!(finite(&v[part], "p99_over_p50") >= 1.0);
+            let share = finite(&v[part], "slow_share");
+            assert!((0.0..=1.0).contains(&share));
+        }
+        let out = run(&["--seconds", "0"]);
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds"));
+    }
+
     /// `--lock-memory` either locks (the bench then still allocates nothing per frame and stays
     /// within its RSS limit: pages are locked as touched, not all at once) or, without the
     /// privilege, fails at start with the reason and the limit to raise.

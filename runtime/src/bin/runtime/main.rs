@@ -6,6 +6,7 @@ mod bench;
 mod detect;
 mod flags;
 mod inspect;
+mod probe;
 mod publish;
 mod serve;
 
@@ -32,6 +33,8 @@ enum Cmd {
     Serve(serve::Args),
     /// Replay point-cloud or depth files as iceoryx2 frames (a camera stand-in).
     Publish(publish::Args),
+    /// Measure the host's own jitter with fixed vector and scalar workloads (no model).
+    Probe(probe::Args),
 }
 
 fn main() {
@@ -42,6 +45,7 @@ fn main() {
         Cmd::Bench(a) => bench::run(a),
         Cmd::Serve(a) => serve::run(a),
         Cmd::Publish(a) => publish::run(a),
+        Cmd::Probe(a) => probe::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
