@@ -123,22 +123,15 @@ def quiet_rounds(runs, quiet=1.15, target=1.3):
             f"met p99 ≤ {target} × p50; the other {len(n)} runs: {met(n)} met it.")
 
 
-def slow_frames(d, frame_factor=1.3, probe_factor=1.15):
-    """(frames slower than frame_factor × the run's p50, how many of them had a vector probe,
-    and how many a scalar probe, slower than probe_factor × its median right before or right
-    after them). The probes are fixed workloads with no memory traffic: when one is slow too,
-    the CPU under the process was slow, not the frame's own work."""
-    f = d["frame_ms"]
-    if not d.get("probe_ms"):
+def slow_frames(d):
+    """(frames slower than 1.3 × the run's p50, how many of them had the vector probe, and how
+    many the scalar probe, slower than 1.15 × its median right before or after them), as the
+    bench counts them (`slow_frames`). When a probe is slow too, the CPU under the process was
+    slow, not the frame's own work."""
+    s = d.get("slow_frames")
+    if not s:
         return 0, 0, 0
-    p50 = d["total_ms"]["p50"]
-    slow = [i for i, v in enumerate(f) if v > frame_factor * p50]
-
-    def with_slow(p):
-        q50 = statistics.median(p)
-        near = lambda i: max(p[i], p[i + 1] if i + 1 < len(p) else p[i])
-        return sum(near(i) > probe_factor * q50 for i in slow)
-    return len(slow), with_slow(d["probe_ms"]), with_slow(d["probe_scalar_ms"])
+    return s["frames"], s["next_to_slow_vector_probe"], s["next_to_slow_scalar_probe"]
 
 
 def frames_svg(runs):

@@ -604,6 +604,44 @@ pub fn host_probe() -> HostProbe {
     }
 }
 
+/// The frames slower than [`SLOW_FRAME`] × the p50 of a run with `--host-probe`, and how many
+/// of them had a slow probe part (over [`SLOW_PROBE`] × its median) right before or right after
+/// them: frames that the CPU under the process slowed, not their own work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct SlowFrames {
+    pub frames: usize,
+    pub next_to_slow_vector_probe: usize,
+    pub next_to_slow_scalar_probe: usize,
+}
+
+/// A frame slower than this × the run's p50 is slow (the tail ratio).
+pub const SLOW_FRAME: f64 = 1.3;
+/// A probe slower than this × its median is slow.
+pub const SLOW_PROBE: f64 = 1.15;
+
+/// [`SlowFrames`] of frame times `frame_ms` (in order, p50 `p50`) and the probe parts timed
+/// before each frame (`vector_ms[i]`, `scalar_ms[i]` just before frame `i`).
+pub fn slow_frames(frame_ms: &[f64], p50: f64, vector_ms: &[f64], scalar_ms: &[f64]) -> SlowFrames {
+    let slow: Vec<usize> = (0..frame_ms.len())
+        .filter(|&i| frame_ms[i] > SLOW_FRAME * p50)
+        .collect();
+    let next_to_slow = |probe: &[f64]| {
+        if probe.is_empty() {
+            return 0;
+        }
+        let median = Summary::of(&mut probe.to_vec()).p50;
+        let at = |i: usize| probe[i.min(probe.len() - 1)];
+        slow.iter()
+            .filter(|&&i| at(i).max(at(i + 1)) > SLOW_PROBE * median)
+            .count()
+    };
+    SlowFrames {
+        frames: slow.len(),
+        next_to_slow_vector_probe: next_to_slow(vector_ms),
+        next_to_slow_scalar_probe: next_to_slow(scalar_ms),
+    }
+}
+
 /// `.npy` v1.0 bytes of a C-order little-endian int32 `[n, 3]` array (voxel coordinates).
 pub fn npy_coords_bytes(coords: &[[i32; 3]]) -> Vec<u8> {
     let mut h = format!(
@@ -626,6 +664,28 @@ pub fn npy_coords_bytes(coords: &[[i32; 3]]) -> Vec<u8> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn slow_frames_count_the_probes_on_either_side() {
+        // Frames 2 and 5 are slow; the vector probe is slow before frame 2, the scalar one only
+        // after frame 5 (the last frame: its "after" is its own probe).
+        let frames = [10.0, 10.0, 20.0, 10.0, 10.0, 14.0];
+        let vector = [1.0, 1.0, 2.0, 1.0, 1.0, 1.0];
+        let scalar = [1.0, 1.0, 1.0, 1.0, 1.0, 1.5];
+        let s = super::slow_frames(&frames, 10.0, &vector, &scalar);
+        assert_eq!(
+            s,
+            super::SlowFrames {
+                frames: 2,
+                next_to_slow_vector_probe: 1,
+                next_to_slow_scalar_probe: 1
+            }
+        );
+        assert_eq!(
+            super::slow_frames(&frames, 10.0, &[], &[]).next_to_slow_vector_probe,
+            0
+        );
+    }
+
     use super::*;
 
     #[test]

@@ -2118,6 +2118,12 @@ mod bench {
             }
             assert_eq!(v["probe_summary_ms"].is_null(), !probe, "{v}");
             assert_eq!(v["probe_scalar_summary_ms"].is_null(), !probe, "{v}");
+            assert_eq!(v["slow_frames"].is_null(), !probe, "{v}");
+            if probe {
+                let slow = v["slow_frames"]["frames"].as_u64().unwrap();
+                // Of 4 frames only the 2 above the (nearest-rank) p50 can be slow.
+                assert!(slow <= 2, "{v}");
+            }
             assert!(finite(&v, "gflop_per_frame") > 0.0);
             assert!(finite(&v, "gflops_achieved") > 0.0);
             assert!(v["peak_rss_bytes"].as_u64().unwrap() > 0);

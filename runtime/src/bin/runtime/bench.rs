@@ -412,6 +412,9 @@ pub fn run(a: Args) -> Result<()> {
     let probe_scalar = a
         .host_probe
         .then(|| Summary::of(&mut rec.probe_scalar.clone()));
+    let slow = a
+        .host_probe
+        .then(|| bench::slow_frames(&rec.wall, total.p50, &rec.probe, &rec.probe_scalar));
 
     if a.json {
         let stages: Vec<_> = names
@@ -449,6 +452,7 @@ pub fn run(a: Args) -> Result<()> {
             "probe_summary_ms": probe,
             "probe_scalar_ms": rec.probe_scalar,
             "probe_scalar_summary_ms": probe_scalar,
+            "slow_frames": slow,
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
@@ -517,7 +521,7 @@ pub fn run(a: Args) -> Result<()> {
         String::new()
     };
     println!("p99 / p50            {ratio:.3}{p99_note}");
-    if let (Some(v), Some(s)) = (probe, probe_scalar) {
+    if let (Some(v), Some(s), Some(slow)) = (probe, probe_scalar, slow) {
         println!(
             "host probe           vector p50 {:.3} ms, p99 / p50 {:.3}; scalar p50 {:.3} ms, p99 / p50 {:.3} \
              (the CPU's own jitter between frames)",
@@ -525,6 +529,15 @@ pub fn run(a: Args) -> Result<()> {
             v.p99 / v.p50,
             s.p50,
             s.p99 / s.p50
+        );
+        println!(
+            "slow frames          {} over {} × p50; next to a slow probe (over {} × its median): \
+             vector {}, scalar {}",
+            slow.frames,
+            bench::SLOW_FRAME,
+            bench::SLOW_PROBE,
+            slow.next_to_slow_vector_probe,
+            slow.next_to_slow_scalar_probe
         );
     }
     println!(
