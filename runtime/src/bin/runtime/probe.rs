@@ -56,9 +56,14 @@ fn part(times: &[f64], at: &[f64], slow: f64) -> Part {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    if !(a.seconds > 0.0 && a.seconds.is_finite()) {
-        bail!("--seconds must be a positive number");
-    }
+    let start = Instant::now();
+    let Some(end) = Duration::try_from_secs_f64(a.seconds)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .and_then(|d| start.checked_add(d))
+    else {
+        bail!("--seconds must be a positive number of seconds");
+    };
     if !(a.slow > 1.0 && a.slow.is_finite()) {
         bail!("--slow must be a number above 1");
     }
@@ -66,8 +71,6 @@ pub fn run(a: Args) -> Result<()> {
         kernels::set_threads(t);
     }
     let (mut vector, mut scalar, mut at) = (Vec::new(), Vec::new(), Vec::new());
-    let start = Instant::now();
-    let end = start + Duration::from_secs_f64(a.seconds);
     while Instant::now() < end {
         at.push(start.elapsed().as_secs_f64() * 1e3);
         let p = bench::host_probe();
@@ -99,7 +102,7 @@ pub fn run(a: Args) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} probes in {:.0} s on {} thread(s); slow = over {} × the median",
+        "{} probes in {:.1} s on {} thread(s); slow = over {} × the median",
         vector.len(),
         a.seconds,
         kernels::threads(),
