@@ -18,7 +18,6 @@ use std::time::Duration;
 use crate::engine::stage_clock;
 
 use crate::kernel_map::{CoordHierarchy, KernelMap};
-use crate::kernels::pool::SharedMut;
 use crate::kernels::{QuantBuf, Weights};
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerSpec, WeightSource};
 use crate::nn::Dense;
@@ -130,29 +129,79 @@ impl BasicBlock {
         }
         residual_relu(&mut buf[..n * c], &res[..n * c]);
     }
+
+    /// [`Self::forward_in_place`] with the output in `res` instead (same bits): conv2 writes
+    /// over the dead input in `buf` and the residual join stores its sum in `res`. The block
+    /// needs no buffer besides `buf`, `tmp` and `res`, and its output outlives `buf`.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_to_res(
+        &self,
+        map: &KernelMap,
+        buf: &mut [f32],
+        n: usize,
+        tmp: &mut [f32],
+        res: &mut [f32],
+        xq: &mut QuantBuf,
+    ) {
+        let c = self.conv2.cout();
+        let x = &buf[..n * self.conv1.cin()];
+        self.conv1.forward(map, x, tmp, n, true, xq);
+        let h = &tmp[..n * self.conv1.cout()];
+        match &self.ds {
+            Some(ds) => {
+                ds.forward_quantized(x, xq, n, res, false);
+                self.conv2.forward(map, h, buf, n, false, xq);
+                residual_relu_into(&buf[..n * c], &mut res[..n * c]);
+            }
+            None => {
+                self.conv2.forward(map, h, res, n, false, xq);
+                residual_relu(&mut res[..n * c], &buf[..n * c]);
+            }
+        }
+    }
 }
 
 /// [`add_relu`] (`y = max(y + r, 0)`, same bits: `max` gives +0 for a sum that is ±0 or NaN
 /// either way) on AVX-512 where the CPU has it.
 fn residual_relu(y: &mut [f32], r: &[f32]) {
+    let n = y.len().min(r.len());
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature.
-            return unsafe { residual_relu_avx512(y, r) };
+            let py = y.as_mut_ptr();
+            // SAFETY: the CPU has the feature; both hold `n` floats.
+            return unsafe { residual_relu_avx512(py, py, r.as_ptr(), n) };
         }
     }
     add_relu(y, r)
 }
 
+/// [`residual_relu`] with the sum stored in `r`: `r = max(y + r, 0)`, the same operations in
+/// the same order, hence the same bits.
+fn residual_relu_into(y: &[f32], r: &mut [f32]) {
+    let n = y.len().min(r.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            let pr = r.as_mut_ptr();
+            // SAFETY: the CPU has the feature; both hold `n` floats.
+            return unsafe { residual_relu_avx512(pr, y.as_ptr(), pr, n) };
+        }
+    }
+    for (a, &v) in r.iter_mut().zip(y) {
+        *a = (v + *a).max(0.0);
+    }
+}
+
+/// `dst[i] = max(y[i] + r[i], 0)` for `i < n`; `dst` may be `y` or `r` (each element is read
+/// before it is written).
+///
 /// # Safety
-/// The CPU has AVX-512F.
+/// The CPU has AVX-512F; the pointers are valid for `n` floats.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn residual_relu_avx512(y: &mut [f32], r: &[f32]) {
+unsafe fn residual_relu_avx512(dst: *mut f32, py: *const f32, pr: *const f32, n: usize) {
     use std::arch::x86_64::*;
-    let n = y.len().min(r.len());
-    let (py, pr) = (y.as_mut_ptr(), r.as_ptr());
     let zero = _mm512_setzero_ps();
     let mut i = 0;
     while i < n {
@@ -166,80 +215,8 @@ unsafe fn residual_relu_avx512(y: &mut [f32], r: &[f32]) {
             _mm512_maskz_loadu_ps(m, pr.add(i)),
         );
         // vmaxps(v, 0): v where v > 0, else the second operand (+0, also for NaN).
-        _mm512_mask_storeu_ps(py.add(i), m, _mm512_max_ps(v, zero));
+        _mm512_mask_storeu_ps(dst.add(i), m, _mm512_max_ps(v, zero));
         i += 16;
-    }
-}
-
-/// Rows from which [`concat`] splits over the pool.
-const PARALLEL_ROWS: usize = 2048;
-
-/// `cat[r] = [a[r], b[r]]` for rows `0..n`, `a` rows `ca` wide and `b` rows `cb` wide: the
-/// decoder's concatenation, in 64-byte moves on AVX-512 (two `memcpy` calls per row cost
-/// about as much as the bytes they move), a large level in two halves on the pool.
-fn concat(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize, n: usize) {
-    let w = ca + cb;
-    let (cat, a, b) = (&mut cat[..n * w], &a[..n * ca], &b[..n * cb]);
-    let rows = |cat: &mut [f32], r0: usize, r1: usize| {
-        let (a, b) = (&a[r0 * ca..r1 * ca], &b[r0 * cb..r1 * cb]);
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has the feature; the slices hold r1 − r0 rows each.
-                unsafe { concat_avx512(cat, a, ca, b, cb) };
-                return;
-            }
-        }
-        concat_portable(cat, a, ca, b, cb);
-    };
-    if n < PARALLEL_ROWS {
-        return rows(cat, 0, n);
-    }
-    let half = n / 2;
-    let out = SharedMut(cat.as_mut_ptr());
-    let task = |t: usize| {
-        let (r0, r1) = if t == 0 { (0, half) } else { (half, n) };
-        // SAFETY: the two tasks write the disjoint rows r0..r1 of `cat`.
-        rows(unsafe { out.slice(r0 * w, (r1 - r0) * w) }, r0, r1);
-    };
-    crate::kernels::run_tasks(2, &task);
-}
-
-/// [`concat`] on one thread, portably.
-fn concat_portable(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize) {
-    let w = ca + cb;
-    for (r, row) in cat.chunks_exact_mut(w).enumerate() {
-        row[..ca].copy_from_slice(&a[r * ca..(r + 1) * ca]);
-        row[ca..].copy_from_slice(&b[r * cb..(r + 1) * cb]);
-    }
-}
-
-/// [`concat_portable`] on AVX-512: 16 floats a move, a masked move for a width's last < 16.
-///
-/// # Safety
-/// The CPU has AVX-512F; `cat` holds the rows of `a` (`ca` wide) and `b` (`cb` wide).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn concat_avx512(cat: &mut [f32], a: &[f32], ca: usize, b: &[f32], cb: usize) {
-    use std::arch::x86_64::*;
-    let w = ca + cb;
-    let n = cat.len() / w.max(1);
-    debug_assert!(a.len() == n * ca && b.len() == n * cb);
-    let part = |dst: *mut f32, src: *const f32, c: usize| {
-        let mut j = 0;
-        while j + 16 <= c {
-            _mm512_storeu_ps(dst.add(j), _mm512_loadu_ps(src.add(j)));
-            j += 16;
-        }
-        if j < c {
-            let m = ((1u32 << (c - j)) - 1) as u16;
-            _mm512_mask_storeu_ps(dst.add(j), m, _mm512_maskz_loadu_ps(m, src.add(j)));
-        }
-    };
-    let (o, pa, pb) = (cat.as_mut_ptr(), a.as_ptr(), b.as_ptr());
-    for r in 0..n {
-        part(o.add(r * w), pa.add(r * ca), ca);
-        part(o.add(r * w + ca), pb.add(r * cb), cb);
     }
 }
 
@@ -433,27 +410,31 @@ impl Backbone {
         }
 
         // Decoder: stage 5 + i at level 3 − i = block(cat(relu(up_i(stage 4 + i)), skip)).
-        // Unless `keep`, block 5 + i writes over its input in `cat`, where up_(i+1) reads it.
+        // The transposed convolution writes the concatenation itself (its output in the first
+        // columns, the skip copied in as each row range is done). Unless `keep`, blocks 5..7
+        // write into `t_up`, where the next level's transposed convolution reads them, and
+        // block 8 over its input in `cat`.
         for i in 0..4 {
             let lf = 3 - i;
-            let up = &self.up[i];
+            let (up, dec) = (&self.up[i], &self.dec[i]);
             let nx = n(lf + 1) * widths[4 + i];
+            let nl = n(lf);
+            let w = dec.conv1.cin();
+            let cs = w - up.cout();
             let x = match keep || i == 0 {
                 true => &stages[4 + i][..nx],
-                false => &cat[..nx],
+                false => &t_up[..nx],
             };
-            up.forward_transposed(maps.down(lf), x, t_up, n(lf), true, xq);
             // Skip of level lf: the stem (level 0) or block lf.
-            let skip = &stages[lf];
-            let w = self.dec[i].conv1.cin();
-            let (cu, cs) = (up.cout(), w - up.cout());
-            let nl = n(lf);
-            concat(cat, t_up, cu, skip, cs, nl);
+            let skip = (&stages[lf][..], cs);
+            up.forward_transposed_concat(maps.down(lf), x, skip, cat, nl, true, xq);
             let map = maps.submanifold(lf, 3);
-            // `t_up` is consumed by the concatenation: it takes the residual.
-            match keep {
-                true => self.dec[i].forward(map, cat, n(lf), &mut stages[5 + i], tmp, t_up, xq),
-                false => self.dec[i].forward_in_place(map, cat, n(lf), tmp, t_up, xq),
+            // The transposed convolution's input (`t_up` unless `keep`) is dead: `t_up` takes
+            // the residual (and, for blocks 5..7 unless `keep`, the output).
+            match (keep, i) {
+                (true, _) => dec.forward(map, cat, nl, &mut stages[5 + i], tmp, t_up, xq),
+                (false, 3) => dec.forward_in_place(map, cat, nl, tmp, t_up, xq),
+                (false, _) => dec.forward_to_res(map, cat, nl, tmp, t_up, xq),
             }
             clock.lap(timings);
         }
@@ -577,7 +558,8 @@ pub struct BackboneWorkspace {
     stages: [Vec<f32>; 10],
     widths: [usize; 10],
     t_down: Vec<f32>,
-    /// Transposed-conv output, and the residual of every block (free at those times).
+    /// The residual of every block; unless the decoder's stages are kept, also the output of
+    /// blocks 5..7 (each the next level's transposed-convolution input).
     t_up: Vec<f32>,
     cat: Vec<f32>,
     tmp: Vec<f32>,
@@ -676,38 +658,26 @@ mod tests {
     use crate::model_format::{layers, LayerKind};
     use std::collections::HashMap;
 
-    /// The vector concatenation and residual join give the portable ones' bits, on odd widths
-    /// and lengths, split over the pool or not, with zeros of both signs and NaNs.
+    /// The residual joins give the portable one's bits, on odd lengths, with zeros of both
+    /// signs and NaNs.
     #[test]
-    fn concat_and_residual_match_the_portable_loops() {
+    fn residual_joins_match_the_portable_loop() {
         let u = crate::golden::uniform(11, 80_000);
         let mut v: Vec<f32> = u.iter().map(|&x| x as f32).collect();
         for i in (0..v.len()).step_by(13) {
             v[i] = [0.0, -0.0, f32::NAN, -f32::NAN, 1e-45, -1e-45][i % 6];
         }
-        for (ca, cb, n) in [
-            (96, 16, 7),
-            (3, 17, 5),
-            (16, 0, 9),
-            (1, 1, 1),
-            (33, 31, 2100),
-        ] {
-            let (a, b) = (&v[..ca * n], &v[7..7 + cb * n]);
-            let mut want = vec![0f32; (ca + cb) * n];
-            concat_portable(&mut want, a, ca, b, cb);
-            let mut got = vec![1f32; (ca + cb) * n];
-            concat(&mut got, a, ca, b, cb, n);
-            let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&got), bits(&want), "{ca} {cb} {n}");
-        }
+        let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
         for len in [0usize, 1, 15, 16, 17, 1000, 39_001] {
             let r = &v[999..999 + len];
             let mut want = v[..len].to_vec();
             add_relu(&mut want, r);
             let mut got = v[..len].to_vec();
             residual_relu(&mut got, r);
-            let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&got), bits(&want), "len {len}");
+            let mut into = r.to_vec();
+            residual_relu_into(&v[..len], &mut into);
+            assert_eq!(bits(&into), bits(&want), "into, len {len}");
         }
     }
 
@@ -797,6 +767,73 @@ mod tests {
             let mut out = vec![0f32; rows.len() * f];
             b.final_rows(&mut ws, &rows, &mut out);
             assert_eq!(bits(&out), bits(&pick(&rows)));
+        }
+    }
+
+    /// The three ways a block runs (separate output, over its input, into the residual
+    /// buffer) give the same bits, with a downsample and with the identity residual, f32 and
+    /// int8.
+    #[test]
+    fn block_forward_variants_are_bit_identical() {
+        let cfg = ArchConfig::edge();
+        let coords = crate::kernel_map::tests::random_coords(260, 8, 11);
+        let mut h = CoordHierarchy::new(1, 300, &[(0, 3)]);
+        h.build(&coords).unwrap();
+        let (n, map) = (h.level(0).len(), h.submanifold(0, 3));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for int8 in [false, true] {
+            let mut src = RandomSource { asked: vec![] };
+            for name in ["block1", "block5"] {
+                let mut b = BasicBlock::load(&cfg, &mut src, name).unwrap();
+                if int8 {
+                    let q = |c: &SparseConv, seed| {
+                        let s = layer_spec(&cfg, "backbone.block5.0.conv1");
+                        let s = LayerSpec {
+                            cin: c.cin(),
+                            cout: c.cout(),
+                            ..s
+                        };
+                        let k = s.kvol() * c.cin() * c.cout();
+                        let w = Weights::I8 {
+                            q: crate::golden::uniform(seed, k)
+                                .iter()
+                                .map(|u| (u * 127.0) as i8)
+                                .collect(),
+                            scale: vec![0.002; c.cout()],
+                        };
+                        SparseConv::new(&s, &w, vec![0.01; c.cout()]).unwrap()
+                    };
+                    b.conv1 = q(&b.conv1, 1);
+                    b.conv2 = q(&b.conv2, 2);
+                }
+                assert_eq!(b.ds.is_some(), name == "block5");
+                let (ci, co) = (b.conv1.cin(), b.conv2.cout());
+                let x: Vec<f32> = crate::golden::uniform(5, n * ci)
+                    .iter()
+                    .map(|&u| u as f32)
+                    .collect();
+                let mut xq = QuantBuf::new(300, ci.max(co));
+                let w = ci.max(co);
+                let (mut tmp, mut res) = (vec![0f32; n * w], vec![0f32; n * w]);
+                let mut want = vec![0f32; n * co];
+                b.forward(map, &x, n, &mut want, &mut tmp, &mut res, &mut xq);
+                let mut buf = x.clone();
+                buf.resize(n * w, 0.0);
+                b.forward_in_place(map, &mut buf, n, &mut tmp, &mut res, &mut xq);
+                assert_eq!(
+                    bits(&buf[..n * co]),
+                    bits(&want),
+                    "{name} int8 {int8} in place"
+                );
+                let mut buf = x.clone();
+                buf.resize(n * w, 0.0);
+                b.forward_to_res(map, &mut buf, n, &mut tmp, &mut res, &mut xq);
+                assert_eq!(
+                    bits(&res[..n * co]),
+                    bits(&want),
+                    "{name} int8 {int8} to res"
+                );
+            }
         }
     }
 

@@ -71,7 +71,8 @@ impl SparseConv {
         let pairs = |w: usize| map.pairs(w);
         let flops = self.flops(map.len() + map.identity_centre().map_or(0, |_| n_out));
         with_pool(flops, |pool| {
-            self.by_output(pool, &pairs, map.identity_centre(), x, xq, y, n_out, relu)
+            let c = map.identity_centre();
+            self.by_output(pool, &pairs, c, x, xq, (y, self.cout, &[]), n_out, relu)
         })
     }
 
@@ -83,6 +84,40 @@ impl SparseConv {
         down: &KernelMap,
         x: &[f32],
         y: &mut [f32],
+        n_fine: usize,
+        relu: bool,
+        xq: &mut QuantBuf,
+    ) {
+        self.transposed(down, x, (y, self.cout, &[]), n_fine, relu, xq)
+    }
+
+    /// The decoder's concatenation with [`Self::forward_transposed`] written in place:
+    /// `cat[f] = [y[f], skip[f]]` for the `n_fine` fine rows, `cat` rows `cout + cs` wide and
+    /// `skip` rows `cs` wide. The result goes straight into the first columns of `cat` and each
+    /// task copies its rows' skip while they are in cache (no `[n_fine, cout]` buffer to copy
+    /// from). Same bits as the convolution and a copy.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_transposed_concat(
+        &self,
+        down: &KernelMap,
+        x: &[f32],
+        (skip, cs): (&[f32], usize),
+        cat: &mut [f32],
+        n_fine: usize,
+        relu: bool,
+        xq: &mut QuantBuf,
+    ) {
+        let skip = &skip[..n_fine * cs];
+        self.transposed(down, x, (cat, self.cout + cs, skip), n_fine, relu, xq)
+    }
+
+    /// [`Self::forward_transposed`] into rows `ldy` apart, filled past `cout` from `tail`
+    /// (see [`Self::by_output`]).
+    fn transposed(
+        &self,
+        down: &KernelMap,
+        x: &[f32],
+        y: (&mut [f32], usize, &[f32]),
         n_fine: usize,
         relu: bool,
         xq: &mut QuantBuf,
@@ -111,6 +146,10 @@ impl SparseConv {
     /// run. Every output row gets the same terms in the same order as on one thread
     /// (centre, then offsets `0..kvol`): results are bit-identical whatever the split. A map
     /// whose output rows are not sorted runs offset by offset instead (same results).
+    ///
+    /// Output row `r` is `y[r·ldy..][..cout]` (`ldy >= cout`); when `ldy > cout` the rest of the
+    /// row is filled from `tail` (rows `ldy − cout` wide), so `y` receives the concatenation
+    /// `[conv, tail]`.
     #[allow(clippy::too_many_arguments)]
     fn by_output<'m>(
         &self,
@@ -119,17 +158,22 @@ impl SparseConv {
         centre: Option<usize>,
         x: &[f32],
         xq: &QuantBuf,
-        y: &mut [f32],
+        (y, ldy, tail): (&mut [f32], usize, &[f32]),
         n_out: usize,
         relu: bool,
     ) {
         let c = self.cout;
-        let y = &mut y[..n_out * c];
+        assert!(
+            ldy >= c,
+            "output rows {ldy} apart are narrower than cout {c}"
+        );
+        let ct = ldy - c;
+        let (y, tail) = (&mut y[..n_out * ldy], &tail[..n_out * ct]);
         let kvol = self.w.len();
         if !(0..kvol).all(|w| is_sorted(pairs(w).1)) {
-            return self.by_offset(pool, pairs, centre, x, xq, y, relu);
+            return self.by_offset(pool, pairs, centre, x, xq, (y, ldy, tail), n_out, relu);
         }
-        let mut block = block_rows(c);
+        let mut block = block_rows(ldy);
         if let Some(p) = pool {
             block = block.min(n_out.div_ceil(p.threads() * TASKS_PER_THREAD).max(1));
         }
@@ -138,9 +182,9 @@ impl SparseConv {
         let task = |t: usize| {
             let (o0, o1) = (t * block, ((t + 1) * block).min(n_out));
             // SAFETY: task `t` alone writes rows o0..o1 of `y`, which outlives the dispatch.
-            let ys =
-                unsafe { std::slice::from_raw_parts_mut(out.get().add(o0 * c), (o1 - o0) * c) };
-            self.rows(pairs, centre, x, xq, ys, (o0, o1, n_out), relu);
+            let ys = unsafe { out.slice(o0 * ldy, (o1 - o0) * ldy) };
+            let ts = &tail[o0 * ct..o1 * ct];
+            self.rows(pairs, centre, x, xq, (ys, ldy, ts), (o0, o1, n_out), relu);
         };
         match pool {
             Some(p) if tasks > 1 => p.run(tasks, &task),
@@ -148,8 +192,8 @@ impl SparseConv {
         }
     }
 
-    /// Output rows `o0..o1` (in `ys`, which starts at row `o0`) of [`Self::by_output`], on the
-    /// calling thread.
+    /// Output rows `o0..o1` (in `ys`, which starts at row `o0`, and `tail`, their tails) of
+    /// [`Self::by_output`], on the calling thread.
     #[allow(clippy::too_many_arguments)]
     fn rows<'m>(
         &self,
@@ -157,7 +201,7 @@ impl SparseConv {
         centre: Option<usize>,
         x: &[f32],
         xq: &QuantBuf,
-        ys: &mut [f32],
+        (ys, ldy, tail): (&mut [f32], usize, &[f32]),
         (o0, o1, n_out): (usize, usize, usize),
         relu: bool,
     ) {
@@ -167,7 +211,7 @@ impl SparseConv {
         // the identity, so that the prequantised rows of `xq` are read at their own index).
         // Added to zeros rather than written: the zero fill (`rep stosb`) claims the block's
         // lines without reading them, and writing the centre straight away measured 10–15 %
-        // slower on AMX.
+        // slower on AMX. Whole rows, tails included: one fill of the block.
         ys.fill(0.0);
         if let Some(w) = centre {
             for a in (o0..o1).step_by(CHUNK) {
@@ -176,13 +220,14 @@ impl SparseConv {
                     *iv = (a + i) as u32;
                     *ov = (a - o0 + i) as u32;
                 }
-                self.w[w].gather_matmul_scatter_add_quantized_with(
+                self.w[w].gather_matmul_scatter_add_quantized_strided_with(
                     None,
                     x,
                     xq,
                     &ib[..n],
                     &ob[..n],
                     ys,
+                    ldy,
                 );
             }
         }
@@ -197,17 +242,19 @@ impl SparseConv {
                 for (b, &v) in ob.iter_mut().zip(o) {
                     *b = v - o0 as u32;
                 }
-                self.w[w].gather_matmul_scatter_add_quantized_with(
+                self.w[w].gather_matmul_scatter_add_quantized_strided_with(
                     None,
                     x,
                     xq,
                     i,
                     &ob[..o.len()],
                     ys,
+                    ldy,
                 );
             }
         }
-        bias_relu(ys, &self.bias, relu);
+        bias_relu_rows(ys, ldy, &self.bias, relu);
+        copy_columns(ys, ldy, self.cout, tail, ldy - self.cout);
     }
 
     /// The convolution one offset at a time, each product split over `pool` by itself (the
@@ -220,21 +267,24 @@ impl SparseConv {
         centre: Option<usize>,
         x: &[f32],
         xq: &QuantBuf,
-        y: &mut [f32],
+        (y, ldy, tail): (&mut [f32], usize, &[f32]),
+        n: usize,
         relu: bool,
     ) {
-        let n = y.len() / self.cout;
+        let y = &mut y[..n * ldy];
         match centre {
-            Some(c) => self.w[c].matmul_quantized_with(pool, x, xq, n, y, false),
+            Some(c) => self.w[c].matmul_quantized_strided_with(pool, x, xq, n, y, ldy, false),
             None => y.fill(0.0),
         }
         for w in 0..self.w.len() {
             let (inp, out) = pairs(w);
             for (i, o) in inp.chunks(CHUNK).zip(out.chunks(CHUNK)) {
-                self.w[w].gather_matmul_scatter_add_quantized_with(pool, x, xq, i, o, y);
+                let m = &self.w[w];
+                m.gather_matmul_scatter_add_quantized_strided_with(pool, x, xq, i, o, y, ldy);
             }
         }
-        bias_relu(y, &self.bias, relu);
+        bias_relu_rows(y, ldy, &self.bias, relu);
+        copy_columns(y, ldy, self.cout, tail, ldy - self.cout);
     }
 }
 
@@ -282,6 +332,76 @@ fn is_sorted(v: &[u32]) -> bool {
     a.chunks(256)
         .zip(b.chunks(256))
         .all(|(a, b)| a.iter().zip(b).fold(0u32, |d, (x, y)| d | (x > y) as u32) == 0)
+}
+
+/// `dst[r][col..col + cb] = b[r]` for every row of `dst` (rows `w` floats apart, `b` rows `cb`
+/// wide), in 64-byte moves on AVX-512 (a `memcpy` call per row costs about as much as the
+/// bytes it moves).
+fn copy_columns(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
+    if cb == 0 {
+        return;
+    }
+    assert!(
+        col + cb <= w,
+        "columns {col}..{} outside rows {w} wide",
+        col + cb
+    );
+    let n = dst.len() / w;
+    let b = &b[..n * cb];
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature; `dst` holds `n` rows of `w`, `b` of `cb`.
+            return unsafe { copy_columns_avx512(dst, w, col, b, cb) };
+        }
+    }
+    copy_columns_portable(dst, w, col, b, cb);
+}
+
+/// [`copy_columns`] portably.
+fn copy_columns_portable(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
+    if cb == 0 {
+        return;
+    }
+    for (row, src) in dst.chunks_exact_mut(w).zip(b.chunks_exact(cb)) {
+        row[col..col + cb].copy_from_slice(src);
+    }
+}
+
+/// [`copy_columns_portable`] on AVX-512: 16 floats a move, a masked move for the last < 16.
+///
+/// # Safety
+/// The CPU has AVX-512F; `b` holds `cb` floats for every whole row of `dst` (`w` floats), and
+/// `col + cb <= w`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn copy_columns_avx512(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
+    use std::arch::x86_64::*;
+    let n = dst.len() / w.max(1);
+    debug_assert!(b.len() >= n * cb && col + cb <= w);
+    let (o, pb) = (dst.as_mut_ptr(), b.as_ptr());
+    for r in 0..n {
+        let (d, s) = (o.add(r * w + col), pb.add(r * cb));
+        let mut j = 0;
+        while j + 16 <= cb {
+            _mm512_storeu_ps(d.add(j), _mm512_loadu_ps(s.add(j)));
+            j += 16;
+        }
+        if j < cb {
+            let m = ((1u32 << (cb - j)) - 1) as u16;
+            _mm512_mask_storeu_ps(d.add(j), m, _mm512_maskz_loadu_ps(m, s.add(j)));
+        }
+    }
+}
+
+/// [`bias_relu`] on rows `ldy` apart (columns `0..bias.len()` of each); the same operations,
+/// hence the same bits.
+fn bias_relu_rows(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) {
+    if ldy == bias.len() {
+        bias_relu(y, bias, relu)
+    } else {
+        bias_relu_strided(y, ldy, bias, relu)
+    }
 }
 
 /// Output-row tasks per thread of one convolution (a few, so that a thread descheduled on a
@@ -451,6 +571,24 @@ widest_vectors! {
     /// vectorised on AVX-512/AVX2 where present (the same add and max on every path: the
     /// same bits).
     pub fn bias_relu(y: &mut [f32], bias: &[f32], relu: bool) = bias_relu_body;
+}
+
+widest_vectors! {
+    /// [`bias_relu`] on the first `bias.len()` columns of rows `ldy` apart.
+    fn bias_relu_strided(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) =
+        bias_relu_strided_body;
+}
+
+#[inline(always)]
+fn bias_relu_strided_body(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) {
+    for row in y.chunks_mut(ldy) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v += b;
+            if relu {
+                *v = v.max(0.0);
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -882,11 +1020,11 @@ mod tests {
                                 let (f, c) = map.pairs(w);
                                 (c, f)
                             };
-                            conv.by_output(p, &pairs, None, x, &xq, &mut y, n, true);
+                            conv.by_output(p, &pairs, None, x, &xq, (&mut y, cout, &[]), n, true);
                         } else {
                             let pairs = |w: usize| map.pairs(w);
                             let c = map.identity_centre();
-                            conv.by_output(p, &pairs, c, x, &xq, &mut y, n, true);
+                            conv.by_output(p, &pairs, c, x, &xq, (&mut y, cout, &[]), n, true);
                         }
                         assert_eq!(
                             bits(&y),
@@ -897,6 +1035,113 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The concatenation written in place (`[conv, tail]` rows `ldy` wide): the transposed
+    /// convolution through `forward_transposed_concat`, and the split and per-offset orders of
+    /// a submanifold one, give the dense result's bits followed by the tail rows, f32 and int8,
+    /// one thread or two, and write nothing past the rows.
+    #[test]
+    fn concatenated_output_is_the_dense_result_then_the_tail() {
+        let input = coords();
+        let mut h = CoordHierarchy::new(3, 400, &[(0, 3)]);
+        h.build(&input).unwrap();
+        let pool = ThreadPool::new(2);
+        const MARK: u32 = 0x7FC0_0F0F;
+        let (cin, cout) = (9, 37);
+        for int8 in [false, true] {
+            let make = |kind, kvol: usize, seed| {
+                let v = rand_vec(kvol * cin * cout, seed);
+                let w = if int8 {
+                    Weights::I8 {
+                        q: v.iter().map(|a| (a * 127.0) as i8).collect(),
+                        scale: vec![0.01; cout],
+                    }
+                } else {
+                    Weights::F32(v)
+                };
+                SparseConv::new(&spec(kind, cin, cout), &w, rand_vec(cout, seed + 2)).unwrap()
+            };
+            let up = make(LayerKind::SparseTransposed, 8, 100);
+            let sub = make(LayerKind::Sparse { k: 3, stride: 1 }, 27, 110);
+            let mut xq = QuantBuf::new(400, cin);
+            for ct in [0, 1, 16, 19, 40] {
+                let ldy = cout + ct;
+                let n = h.level(0).len();
+                // more skip rows than the level has, as the backbone's stage buffers do
+                let tail = rand_vec((n + 3) * ct, 140 + ct as u64);
+                let check = |got: &[f32], dense: &[f32], what: &str| {
+                    assert_eq!(got.len(), n * ldy + 5);
+                    for (k, g) in got.iter().enumerate() {
+                        let (r, j) = (k / ldy, k % ldy);
+                        let want = match (r < n, j < cout) {
+                            (true, true) => dense[r * cout + j].to_bits(),
+                            (true, false) => tail[r * ct + j - cout].to_bits(),
+                            _ => MARK,
+                        };
+                        assert_eq!(g.to_bits(), want, "{what} ct {ct} int8 {int8}: {r} {j}");
+                    }
+                };
+                let marked = || vec![f32::from_bits(MARK); n * ldy + 5];
+                // The transposed convolution, level 1 -> 0, as the backbone calls it.
+                let coarse = h.level(1).len();
+                let xc = rand_vec(coarse * cin, 120);
+                let mut dense = vec![0f32; n * cout];
+                up.forward_transposed(h.down(0), &xc, &mut dense, n, true, &mut xq);
+                let mut st = marked();
+                let skip = (&tail[..], ct);
+                up.forward_transposed_concat(h.down(0), &xc, skip, &mut st, n, true, &mut xq);
+                check(&st, &dense, "transposed");
+                // A submanifold map, split (one thread and two) and offset by offset.
+                let x = rand_vec(n * cin, 130);
+                let map = h.submanifold(0, 3);
+                let mut dense = vec![0f32; n * cout];
+                sub.forward(map, &x, &mut dense, n, true, &mut xq);
+                sub.w[0].quantize_input(&x, n, &mut xq);
+                let pairs = |w: usize| map.pairs(w);
+                let c = map.identity_centre();
+                let t = &tail[..n * ct];
+                for p in [None, Some(&pool)] {
+                    let mut st = marked();
+                    sub.by_output(p, &pairs, c, &x, &xq, (&mut st, ldy, t), n, true);
+                    check(&st, &dense, "by_output");
+                    let mut st = marked();
+                    sub.by_offset(p, &pairs, c, &x, &xq, (&mut st, ldy, t), n, true);
+                    check(&st, &dense, "by_offset");
+                }
+            }
+        }
+    }
+
+    /// The column copy gives the portable loop's bits (and leaves the other columns alone), on
+    /// odd widths and lengths, with zeros of both signs and NaNs.
+    #[test]
+    fn copy_columns_matches_the_portable_loop() {
+        let mut v = rand_vec(160_000, 11);
+        for i in (0..v.len()).step_by(13) {
+            v[i] = [0.0, -0.0, f32::NAN, -f32::NAN, 1e-45, -1e-45][i % 6];
+        }
+        for (ca, cb, n) in [
+            (96, 16, 7),
+            (3, 17, 5),
+            (16, 0, 9),
+            (1, 1, 1),
+            (0, 5, 3),
+            (33, 31, 2100),
+        ] {
+            let w = ca + cb + 2;
+            let b = &v[7..7 + cb * n];
+            let mut want = v[1000..1000 + w * n].to_vec();
+            for r in 0..n {
+                want[r * w + ca..r * w + ca + cb].copy_from_slice(&b[r * cb..(r + 1) * cb]);
+            }
+            let mut portable = v[1000..1000 + w * n].to_vec();
+            copy_columns_portable(&mut portable, w, ca, b, cb);
+            assert_eq!(bits(&portable), bits(&want), "portable {ca} {cb} {n}");
+            let mut got = v[1000..1000 + w * n].to_vec();
+            copy_columns(&mut got, w, ca, b, cb);
+            assert_eq!(bits(&got), bits(&want), "{ca} {cb} {n}");
         }
     }
 

@@ -141,6 +141,9 @@ pub(crate) struct Operands<'a> {
     pub x: *const f32,
     pub in_idx: Option<&'a [u32]>,
     pub y: *mut f32,
+    /// Floats between consecutive rows of `y` (`>= cout`; `cout` for a dense output). Only
+    /// columns `0..cout` of a row are read or written.
+    pub ldy: usize,
     pub out_idx: Option<&'a [u32]>,
     pub accumulate: bool,
     /// The rows of `x` already quantised for this int8 kernel (ignored by f32 matrices).
@@ -205,7 +208,7 @@ pub(crate) fn chunks(k: usize, max: usize, align: usize) -> (usize, usize) {
 fn row_ptrs(
     ops: &Operands,
     (i0, mr): (usize, usize),
-    (cin, cout): (usize, usize),
+    cin: usize,
     xs: &mut [*const f32; MAX_MR],
     ys: &mut [*mut f32; MAX_MR],
 ) {
@@ -216,7 +219,7 @@ fn row_ptrs(
         // SAFETY: indices were validated against the slice lengths by the caller.
         unsafe {
             xs[r] = ops.x.add(ri * cin);
-            ys[r] = ops.y.add(ro * cout);
+            ys[r] = ops.y.add(ro * ops.ldy);
         }
     }
 }
@@ -243,7 +246,7 @@ pub(crate) unsafe fn gemm_f32<K: F32Kernel>(
     let mut i0 = rows.start;
     while i0 < rows.end {
         let mr = K::MR.min(rows.end - i0);
-        row_ptrs(ops, (i0, mr), (cin, cout), &mut xs, &mut ys);
+        row_ptrs(ops, (i0, mr), cin, &mut xs, &mut ys);
         for c in 0..nch {
             let k0 = c * kcs;
             let kc = kcs.min(cin - k0);
@@ -295,7 +298,7 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
     let mut i0 = rows.start;
     while i0 < rows.end {
         let mr = K::MR.min(rows.end - i0);
-        row_ptrs(ops, (i0, mr), (cin, cout), &mut xs, &mut ys);
+        row_ptrs(ops, (i0, mr), cin, &mut xs, &mut ys);
         match ops.xq {
             Some(xq) => {
                 for r in 0..mr {

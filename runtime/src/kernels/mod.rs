@@ -487,19 +487,19 @@ impl PackedMatrix {
         y: &mut [f32],
         accumulate: bool,
     ) {
-        self.dense_with(pool, x, None, rows, y, accumulate)
+        self.dense_with(pool, x, None, rows, (y, self.cout), accumulate)
     }
 
     /// The dense product behind [`matmul_with`](Self::matmul_with) and
     /// [`matmul_quantized_with`](Self::matmul_quantized_with): `xq`, when given, holds `x`'s
-    /// rows quantised for this matrix (and how many).
+    /// rows quantised for this matrix (and how many); the rows of `y` are `ldy` floats apart.
     fn dense_with(
         &self,
         pool: Option<&ThreadPool>,
         x: &[f32],
         xq: Option<(QuantRows, usize)>,
         rows: usize,
-        y: &mut [f32],
+        (y, ldy): (&mut [f32], usize),
         accumulate: bool,
     ) {
         if let Some((_, held)) = xq {
@@ -509,14 +509,16 @@ impl PackedMatrix {
             x.len() >= rows * self.cin,
             "x holds fewer than rows*cin values"
         );
+        assert!(ldy >= self.cout, "ldy {ldy} is below cout {}", self.cout);
         assert!(
-            y.len() >= rows * self.cout,
-            "y holds fewer than rows*cout values"
+            rows == 0 || y.len() >= (rows - 1) * ldy + self.cout,
+            "y holds fewer than rows rows of ldy floats"
         );
         let ops = Operands {
             x: x.as_ptr(),
             in_idx: None,
             y: y.as_mut_ptr(),
+            ldy,
             out_idx: None,
             accumulate,
             xq: xq.map(|q| q.0),
@@ -537,6 +539,7 @@ impl PackedMatrix {
             x: x.as_ptr(),
             in_idx: Some(in_idx),
             y: y.as_mut_ptr(),
+            ldy: self.cout,
             out_idx: None,
             accumulate,
             xq: None,
@@ -573,12 +576,13 @@ impl PackedMatrix {
         out_idx: &[u32],
         y: &mut [f32],
     ) {
-        self.scatter_with(pool, x, None, in_idx, out_idx, y)
+        self.scatter_with(pool, x, None, in_idx, out_idx, (y, self.cout))
     }
 
     /// The scatter-add behind [`gather_matmul_scatter_add_with`](Self::gather_matmul_scatter_add_with)
     /// and its prequantised variant: `xq`, when given, holds `x`'s rows quantised for this
-    /// matrix (and how many). The gather index is scanned once for both bounds.
+    /// matrix (and how many); the rows of `y` are `ldy` floats apart. The gather index is
+    /// scanned once for both bounds.
     fn scatter_with(
         &self,
         pool: Option<&ThreadPool>,
@@ -586,7 +590,7 @@ impl PackedMatrix {
         xq: Option<(QuantRows, usize)>,
         in_idx: &[u32],
         out_idx: &[u32],
-        y: &mut [f32],
+        (y, ldy): (&mut [f32], usize),
     ) {
         assert_eq!(
             in_idx.len(),
@@ -600,11 +604,12 @@ impl PackedMatrix {
                 "in_idx (quantised rows) holds row {m} but the buffer has {held} rows"
             );
         }
-        check_idx(out_idx, y.len(), self.cout, "out_idx");
+        check_out_idx(out_idx, y.len(), (self.cout, ldy));
         let ops = Operands {
             x: x.as_ptr(),
             in_idx: Some(in_idx),
             y: y.as_mut_ptr(),
+            ldy,
             out_idx: Some(out_idx),
             accumulate: true,
             xq: xq.map(|q| q.0),
@@ -868,7 +873,24 @@ impl PackedMatrix {
         y: &mut [f32],
         accumulate: bool,
     ) {
-        self.dense_with(pool, x, xq.held_for(self), rows, y, accumulate)
+        self.dense_with(pool, x, xq.held_for(self), rows, (y, self.cout), accumulate)
+    }
+
+    /// [`matmul_quantized_with`](Self::matmul_quantized_with) into output rows `ldy >= cout`
+    /// floats apart (columns `0..cout` of each; the others are left untouched), e.g. the first
+    /// columns of a concatenation.
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_quantized_strided_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        xq: &QuantBuf,
+        rows: usize,
+        y: &mut [f32],
+        ldy: usize,
+        accumulate: bool,
+    ) {
+        self.dense_with(pool, x, xq.held_for(self), rows, (y, ldy), accumulate)
     }
 
     /// [`gather_matmul_scatter_add`](Self::gather_matmul_scatter_add) reading the int8
@@ -898,7 +920,24 @@ impl PackedMatrix {
         out_idx: &[u32],
         y: &mut [f32],
     ) {
-        self.scatter_with(pool, x, xq.held_for(self), in_idx, out_idx, y)
+        self.scatter_with(pool, x, xq.held_for(self), in_idx, out_idx, (y, self.cout))
+    }
+
+    /// [`gather_matmul_scatter_add_quantized_with`](Self::gather_matmul_scatter_add_quantized_with)
+    /// into output rows `ldy >= cout` floats apart (columns `0..cout` of each; the others are
+    /// left untouched).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gather_matmul_scatter_add_quantized_strided_with(
+        &self,
+        pool: Option<&ThreadPool>,
+        x: &[f32],
+        xq: &QuantBuf,
+        in_idx: &[u32],
+        out_idx: &[u32],
+        y: &mut [f32],
+        ldy: usize,
+    ) {
+        self.scatter_with(pool, x, xq.held_for(self), in_idx, out_idx, (y, ldy))
     }
 }
 
@@ -906,6 +945,25 @@ impl PackedMatrix {
 /// increasing, so no two threads add into one output row (kernel maps built in output order are).
 fn split_by_rows(pool: Option<&ThreadPool>, out_idx: &[u32]) -> bool {
     pool.is_some() && out_idx.windows(2).all(|w| w[0] < w[1])
+}
+
+/// [`check_idx`] for output rows `ldy >= cout` floats apart, of which the last needs only
+/// `cout` floats.
+fn check_out_idx(idx: &[u32], len: usize, (cout, ldy): (usize, usize)) {
+    assert!(ldy >= cout, "ldy {ldy} is below cout {cout}");
+    let rows = if cout == 0 {
+        usize::MAX
+    } else if len < cout {
+        0
+    } else {
+        (len - cout) / ldy + 1
+    };
+    if let Some(&m) = idx.iter().max() {
+        assert!(
+            (m as usize) < rows,
+            "out_idx holds row {m} but the buffer has {rows} rows"
+        );
+    }
 }
 
 /// Panics with a clear message when an index would read or write outside its buffer (the

@@ -522,3 +522,136 @@ fn kernels_prequantised_rows_are_bit_identical() {
         }
     }
 }
+
+/// Output rows `ldy > cout` apart (the decoder writes its transposed convolution into the first
+/// columns of the concatenation): on every path, f32 and int8 (prequantised or not), dense and
+/// scattered, one thread or two, columns `0..cout` get the dense result's bits, every other
+/// float (the gaps and past the last row) keeps its value, and the paths agree with the
+/// portable one (int8: bit for bit).
+#[test]
+fn kernels_strided_output_matches_dense_and_portable() {
+    let mut rng = Rng(0x5EED);
+    let pool = ThreadPool::new(2);
+    const MARK: u32 = 0x7FC0_1234;
+    let marked = |n: usize| vec![f32::from_bits(MARK); n];
+    for &(rows, cin, cout) in &[
+        (1usize, 1usize, 1usize),
+        (13, 27, 32),
+        (37, 300, 259),
+        (61, 64, 96),
+        (7, 259, 1),
+        (100, 16, 17),
+        (33, 3, 45),
+        (2600, 64, 96),
+    ] {
+        let x = rng.vec(rows * cin);
+        let w = rng.vec(cin * cout);
+        let q: Vec<i8> = w.iter().map(|v| (v * 127.0).round() as i8).collect();
+        let s: Vec<f32> = (0..cout).map(|o| 0.01 + 0.001 * (o % 5) as f32).collect();
+        // repeated outputs, and strictly increasing ones (split by rows on the pool)
+        let nout = rows + 5;
+        let in_idx = rng.idx(rows, rows);
+        let rep_out = rng.idx(rows, nout);
+        let inc_out: Vec<u32> = (0..rows as u32).map(|i| i + (i % 3 == 0) as u32).collect();
+        let inc_out: Vec<u32> = inc_out
+            .iter()
+            .scan(0u32, |last, &o| {
+                *last = (*last + 1).max(o);
+                Some(*last - 1)
+            })
+            .collect();
+        for ldy in [cout + 1, cout + 7, cout + 33] {
+            let mut portable: Vec<Vec<f32>> = Vec::new();
+            for p in paths() {
+                let mats = [
+                    PackedMatrix::from_f32_on(p, cin, cout, &w),
+                    PackedMatrix::from_i8_on(p, cin, cout, &q, &s),
+                ];
+                let mut got_all: Vec<Vec<f32>> = Vec::new();
+                for m in &mats {
+                    let what = format!("{} {rows}x{cin}x{cout} ldy {ldy}", m.kernel_name());
+                    let mut xq = QuantBuf::new(rows, cin);
+                    let empty = QuantBuf::new(0, 0);
+                    m.quantize_input(&x, rows, &mut xq);
+                    let check = |got: &[f32], dense: &[f32], n: usize, what: &str| {
+                        for (k, g) in got.iter().enumerate() {
+                            let (r, j) = (k / ldy, k % ldy);
+                            let want = if r < n && j < cout {
+                                dense[r * cout + j].to_bits()
+                            } else {
+                                MARK
+                            };
+                            assert_eq!(g.to_bits(), want, "{what}: row {r} column {j}");
+                        }
+                    };
+                    for xqb in [&xq, &empty] {
+                        for (pl, acc) in [(None, false), (Some(&pool), false), (None, true)] {
+                            let init = |n: usize| {
+                                let mut d = vec![0.25f32; n * cout];
+                                let mut st = marked((n - 1) * ldy + cout + 9);
+                                if acc {
+                                    for r in 0..n {
+                                        for j in 0..cout {
+                                            d[r * cout + j] = (r * 7 + j) as f32 * 0.01;
+                                            st[r * ldy + j] = d[r * cout + j];
+                                        }
+                                    }
+                                } else {
+                                    for r in 0..n {
+                                        st[r * ldy..r * ldy + cout].fill(0.25);
+                                    }
+                                }
+                                (d, st)
+                            };
+                            let (mut d, mut st) = init(rows);
+                            m.matmul_quantized_with(pl, &x, xqb, rows, &mut d, acc);
+                            m.matmul_quantized_strided_with(pl, &x, xqb, rows, &mut st, ldy, acc);
+                            check(&st, &d, rows, &format!("{what} dense acc {acc}"));
+                            if !acc && pl.is_none() && std::ptr::eq(xqb, &xq) {
+                                got_all.push(d.clone());
+                            }
+                            for oo in [&rep_out, &inc_out] {
+                                let n = *oo.iter().max().unwrap() as usize + 1;
+                                let (mut d, mut st) = init(n);
+                                m.gather_matmul_scatter_add_quantized_with(
+                                    pl, &x, xqb, &in_idx, oo, &mut d,
+                                );
+                                m.gather_matmul_scatter_add_quantized_strided_with(
+                                    pl, &x, xqb, &in_idx, oo, &mut st, ldy,
+                                );
+                                check(&st, &d, n, &format!("{what} scatter"));
+                            }
+                        }
+                    }
+                }
+                // against the portable path: f32 close, int8 the same bits
+                if p == Path::Portable {
+                    portable = got_all;
+                } else {
+                    let (_, mag) = reference(&x, &w, rows, cin, cout);
+                    let what = format!("{} {rows}x{cin}x{cout} ldy {ldy}", p.name());
+                    assert_close(&got_all[0], &portable[0], &mag, 1e-5, &what);
+                    assert_eq!(got_all[1], portable[1], "{what} int8 vs portable");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "out_idx holds row 2")]
+fn kernels_strided_output_rejects_rows_past_the_buffer() {
+    let m = PackedMatrix::from_f32(2, 3, &[1.0; 6]);
+    // rows 5 apart: 2 rows need 5 + 3 floats
+    let mut y = vec![0f32; 12];
+    let xq = QuantBuf::new(0, 0);
+    m.gather_matmul_scatter_add_quantized_strided_with(
+        None,
+        &[0.0; 4],
+        &xq,
+        &[0, 1],
+        &[1, 2],
+        &mut y,
+        5,
+    );
+}
