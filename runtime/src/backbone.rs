@@ -102,12 +102,13 @@ impl BasicBlock {
         }
     }
 
-    /// [`Self::forward`] with the output written over the input `buf` (`[n, cin]` in, `[n, cout]`
-    /// out, same bits): with a downsample the input is dead once conv1 and the downsample have
-    /// read it; without one, conv2 goes to `res` and the input (the identity residual) takes
-    /// the sum, which is the same sum.
+    /// [`Self::forward`] with the input in `buf` (`[n, cin]`), which the block overwrites, and
+    /// its output (`[n, cout]`, same bits) left where `out` says. With a downsample, the input
+    /// is dead once conv1 and the downsample (into `res`) have read it, so conv2 writes over it;
+    /// without one, conv2 goes to `res` and the input is the identity residual. Either way the
+    /// join adds the same two terms (in either order: the same sum).
     #[allow(clippy::too_many_arguments)]
-    fn forward_in_place(
+    fn forward_over(
         &self,
         map: &KernelMap,
         buf: &mut [f32],
@@ -115,6 +116,7 @@ impl BasicBlock {
         tmp: &mut [f32],
         res: &mut [f32],
         xq: &mut QuantBuf,
+        out: BlockOut,
     ) {
         let c = self.conv2.cout();
         let x = &buf[..n * self.conv1.cin()];
@@ -127,38 +129,21 @@ impl BasicBlock {
             }
             None => self.conv2.forward(map, h, res, n, false, xq),
         }
-        residual_relu(&mut buf[..n * c], &res[..n * c]);
-    }
-
-    /// [`Self::forward_in_place`] with the output in `res` instead (same bits): conv2 writes
-    /// over the dead input in `buf` and the residual join stores its sum in `res`. The block
-    /// needs no buffer besides `buf`, `tmp` and `res`, and its output outlives `buf`.
-    #[allow(clippy::too_many_arguments)]
-    fn forward_to_res(
-        &self,
-        map: &KernelMap,
-        buf: &mut [f32],
-        n: usize,
-        tmp: &mut [f32],
-        res: &mut [f32],
-        xq: &mut QuantBuf,
-    ) {
-        let c = self.conv2.cout();
-        let x = &buf[..n * self.conv1.cin()];
-        self.conv1.forward(map, x, tmp, n, true, xq);
-        let h = &tmp[..n * self.conv1.cout()];
-        match &self.ds {
-            Some(ds) => {
-                ds.forward_quantized(x, xq, n, res, false);
-                self.conv2.forward(map, h, buf, n, false, xq);
-                residual_relu_into(&buf[..n * c], &mut res[..n * c]);
-            }
-            None => {
-                self.conv2.forward(map, h, res, n, false, xq);
-                residual_relu(&mut res[..n * c], &buf[..n * c]);
-            }
+        let (buf, res) = (&mut buf[..n * c], &mut res[..n * c]);
+        match out {
+            BlockOut::Buf => residual_relu(buf, res),
+            BlockOut::Res => residual_relu_into(buf, res),
         }
     }
+}
+
+/// Where [`BasicBlock::forward_over`] leaves a block's output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BlockOut {
+    /// Over the block's input, in `buf`.
+    Buf,
+    /// In `res`, so that it outlives `buf`.
+    Res,
 }
 
 /// [`add_relu`] (`y = max(y + r, 0)`, same bits: `max` gives +0 for a sum that is ±0 or NaN
@@ -433,8 +418,8 @@ impl Backbone {
             // the residual (and, for blocks 5..7 unless `keep`, the output).
             match (keep, i) {
                 (true, _) => dec.forward(map, cat, nl, &mut stages[5 + i], tmp, t_up, xq),
-                (false, 3) => dec.forward_in_place(map, cat, nl, tmp, t_up, xq),
-                (false, _) => dec.forward_to_res(map, cat, nl, tmp, t_up, xq),
+                (false, 3) => dec.forward_over(map, cat, nl, tmp, t_up, xq, BlockOut::Buf),
+                (false, _) => dec.forward_over(map, cat, nl, tmp, t_up, xq, BlockOut::Res),
             }
             clock.lap(timings);
         }
@@ -819,7 +804,7 @@ mod tests {
                 b.forward(map, &x, n, &mut want, &mut tmp, &mut res, &mut xq);
                 let mut buf = x.clone();
                 buf.resize(n * w, 0.0);
-                b.forward_in_place(map, &mut buf, n, &mut tmp, &mut res, &mut xq);
+                b.forward_over(map, &mut buf, n, &mut tmp, &mut res, &mut xq, BlockOut::Buf);
                 assert_eq!(
                     bits(&buf[..n * co]),
                     bits(&want),
@@ -827,7 +812,7 @@ mod tests {
                 );
                 let mut buf = x.clone();
                 buf.resize(n * w, 0.0);
-                b.forward_to_res(map, &mut buf, n, &mut tmp, &mut res, &mut xq);
+                b.forward_over(map, &mut buf, n, &mut tmp, &mut res, &mut xq, BlockOut::Res);
                 assert_eq!(
                     bits(&res[..n * co]),
                     bits(&want),
