@@ -168,8 +168,10 @@ def frames_svg(runs):
                 # The probe scaled so that its median sits on the run's p50: a host slowdown
                 # lifts both lines together.
                 k = d["total_ms"]["p50"] / statistics.median(d["probe_ms"])
-                parts.extend(f'<circle cx="{x(i):.1f}" cy="{y(min(v * k, top)):.1f}" r="1.3" '
-                             f'fill="{c}"/>' for i, v in enumerate(d["probe_ms"]))
+                dots = "".join(f"M{x(i):.1f},{y(min(v * k, top)):.1f}h0"
+                               for i, v in enumerate(d["probe_ms"]))
+                parts.append(f'<path d="{dots}" stroke="{c}" stroke-width="2.6" '
+                             f'stroke-linecap="round"/>')
         panels.append("\n".join(parts))
     total = len(runs) * (h + pad) + pad
     return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{total}" '
