@@ -124,5 +124,21 @@ pub fn run(a: Args) -> Result<()> {
             p.longest_slow_ms
         );
     }
+    // The same fixed work every time: a tail above `--slow` is the machine's, and no engine's
+    // p99 can be tighter than it here.
+    let worst = (v.summary.p99 / v.summary.p50).max(s.summary.p99 / s.summary.p50);
+    if worst > a.slow {
+        println!(
+            "\nThe p99 of this fixed work is {worst:.2} × its p50: no frame-time target of p99 ≤ {} × p50 \
+             can hold on this machine as it is (something else shares its cores).",
+            a.slow
+        );
+    } else {
+        println!(
+            "\nThe p99 of this fixed work stayed within {} × its p50 for {:.0} s (probe a minute or \
+             more: slow stretches can come seconds apart).",
+            a.slow, a.seconds
+        );
+    }
     Ok(())
 }
