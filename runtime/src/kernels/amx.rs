@@ -257,26 +257,5 @@ impl I8Kernel for AmxI8 {
         }
     }
 
-    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
-        super::avx512::absmax512(x, n)
-    }
-
-    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        super::avx512::quantize512(x, n, inv, 0, dst, n)
-    }
-
-    unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
-        super::avx512::quantize512(x, n, inv, 0, dst, padded)
-    }
-
-    unsafe fn load_rows(
-        src: &[*const u8; MAX_MR],
-        mr: usize,
-        k0: usize,
-        n: usize,
-        dst: *mut u8,
-        padded: usize,
-    ) {
-        super::avx512::load_rows512(src, mr, k0, n, dst, padded, 0)
-    }
+    super::avx512::avx512_row_passes!();
 }

@@ -197,26 +197,35 @@ impl I8Kernel for Avx512Vnni {
             go!(1; 1 2 3 4 5 6 7 8 9 10 11 12)
         }
     }
-    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
-        absmax512(x, n)
-    }
-    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        quantize512(x, n, inv, 0x80, dst, n)
-    }
-    unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
-        quantize512(x, n, inv, 0x80, dst, padded)
-    }
-    unsafe fn load_rows(
-        src: &[*const u8; MAX_MR],
-        mr: usize,
-        k0: usize,
-        n: usize,
-        dst: *mut u8,
-        padded: usize,
-    ) {
-        load_rows512(src, mr, k0, n, dst, padded, 0x80)
-    }
+    avx512_row_passes!();
 }
+
+/// The AVX-512 row passes of an int8 kernel (absmax, quantisation, strip loads) with its own
+/// `XOR` byte: one definition for the AVX-512 VNNI and the AMX kernels.
+macro_rules! avx512_row_passes {
+    () => {
+        unsafe fn absmax(x: *const f32, n: usize) -> f32 {
+            $crate::kernels::avx512::absmax512(x, n)
+        }
+        unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+            $crate::kernels::avx512::quantize512(x, n, inv, Self::XOR, dst, n)
+        }
+        unsafe fn quantize_padded(x: *const f32, n: usize, inv: f32, dst: *mut u8, padded: usize) {
+            $crate::kernels::avx512::quantize512(x, n, inv, Self::XOR, dst, padded)
+        }
+        unsafe fn load_rows(
+            src: &[*const u8; $crate::kernels::driver::MAX_MR],
+            mr: usize,
+            k0: usize,
+            n: usize,
+            dst: *mut u8,
+            padded: usize,
+        ) {
+            $crate::kernels::avx512::load_rows512(src, mr, k0, n, dst, padded, Self::XOR)
+        }
+    };
+}
+pub(crate) use avx512_row_passes;
 
 /// [`I8Kernel::load_rows`] with [`load_row512`]'s loads and stores: the masks computed once
 /// for the block, the row loop inside this instruction set.
