@@ -633,6 +633,31 @@ mod tests {
         }
     }
 
+    /// A convolution of `kvol` offsets with random weights (int8 with random per-column scales,
+    /// or f32) and bias.
+    fn random_conv(
+        kind: LayerKind,
+        kvol: usize,
+        cin: usize,
+        cout: usize,
+        int8: bool,
+        seed: u64,
+    ) -> SparseConv {
+        let v = rand_vec(kvol * cin * cout, seed);
+        let w = if int8 {
+            Weights::I8 {
+                q: v.iter().map(|a| (a * 127.0) as i8).collect(),
+                scale: rand_vec(cout, seed + 1)
+                    .iter()
+                    .map(|a| 0.01 + a.abs() * 0.01)
+                    .collect(),
+            }
+        } else {
+            Weights::F32(v)
+        };
+        SparseConv::new(&spec(kind, cin, cout), &w, rand_vec(cout, seed + 2)).unwrap()
+    }
+
     fn coords() -> Vec<[i32; 3]> {
         let mut state = 7u64;
         let mut set = std::collections::BTreeSet::new();
@@ -960,21 +985,7 @@ mod tests {
         // Wide enough that 64-row blocks give several tasks on 300 rows.
         let (cin, cout) = (9, 1100);
         for int8 in [false, true] {
-            let make = |kind, kvol: usize, seed| {
-                let v = rand_vec(kvol * cin * cout, seed);
-                let w = if int8 {
-                    Weights::I8 {
-                        q: v.iter().map(|a| (a * 127.0) as i8).collect(),
-                        scale: rand_vec(cout, seed + 1)
-                            .iter()
-                            .map(|a| 0.01 + a.abs() * 0.01)
-                            .collect(),
-                    }
-                } else {
-                    Weights::F32(v)
-                };
-                SparseConv::new(&spec(kind, cin, cout), &w, rand_vec(cout, seed + 2)).unwrap()
-            };
+            let make = |kind, kvol, seed| random_conv(kind, kvol, cin, cout, int8, seed);
             let sub = make(LayerKind::Sparse { k: 3, stride: 1 }, 27, 60);
             let down = make(LayerKind::Sparse { k: 2, stride: 2 }, 8, 70);
             let up = make(LayerKind::SparseTransposed, 8, 80);
@@ -1051,18 +1062,7 @@ mod tests {
         const MARK: u32 = 0x7FC0_0F0F;
         let (cin, cout) = (9, 37);
         for int8 in [false, true] {
-            let make = |kind, kvol: usize, seed| {
-                let v = rand_vec(kvol * cin * cout, seed);
-                let w = if int8 {
-                    Weights::I8 {
-                        q: v.iter().map(|a| (a * 127.0) as i8).collect(),
-                        scale: vec![0.01; cout],
-                    }
-                } else {
-                    Weights::F32(v)
-                };
-                SparseConv::new(&spec(kind, cin, cout), &w, rand_vec(cout, seed + 2)).unwrap()
-            };
+            let make = |kind, kvol, seed| random_conv(kind, kvol, cin, cout, int8, seed);
             let up = make(LayerKind::SparseTransposed, 8, 100);
             let sub = make(LayerKind::Sparse { k: 3, stride: 1 }, 27, 110);
             let mut xq = QuantBuf::new(400, cin);
