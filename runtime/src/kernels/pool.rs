@@ -5,8 +5,9 @@
 //! lifetime-erased pointer that is only dereferenced while `run` is on the stack). Workers spin
 //! for a while after a job before sleeping on a condvar, so that the products of one frame, with
 //! the short serial stages between them, do not pay a wake-up each (on a virtual machine waking
-//! an idle vCPU costs tens of µs, and a frame has dozens of dispatches). A `run` that finds the pool busy (nested or concurrent use)
-//! runs its tasks on the calling thread, which gives the same results and cannot deadlock.
+//! an idle vCPU costs tens of µs, and a frame has dozens of dispatches). A `run` that finds the
+//! pool busy (nested or concurrent use) runs its tasks on the calling thread, which gives the
+//! same results and cannot deadlock.
 
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
