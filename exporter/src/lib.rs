@@ -12,3 +12,4 @@ pub mod mesh;
 pub mod scene;
 pub mod show;
 pub mod synth;
+pub mod train;
