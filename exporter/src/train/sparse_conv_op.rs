@@ -224,13 +224,15 @@ fn gather_rows(x: &[f32], cols: usize, idx: &[u32], out: &mut [f32]) {
     }
 }
 
-/// `dW_w = X[in]ᵀ · dY[out]` into `dw` (`[cin, cout]`), on the calling thread.
+/// `dW_w = X[in]ᵀ · dY[out]` into `dw` (`[cin, cout]`), on the calling thread (or the product on
+/// the kernels' pool when `pooled`).
 fn weight_grad(
     x: &[f32],
     dy: &[f32],
     (cin, cout): (usize, usize),
     pairs: &(Vec<u32>, Vec<u32>),
     dw: &mut [f32],
+    pooled: bool,
 ) {
     let (inp, out) = pairs;
     let p = inp.len();
@@ -244,7 +246,11 @@ fn weight_grad(
     gather_rows(dy, cout, out, &mut g);
     let pm = PackedMatrix::from_f32(p, cout, &g);
     drop(g);
-    pm.matmul_with(None, &xt, cin, dw, false);
+    if pooled {
+        pm.matmul(&xt, cin, dw, false);
+    } else {
+        pm.matmul_with(None, &xt, cin, dw, false);
+    }
 }
 
 impl CustomOp2 for SparseConvOp {
@@ -325,7 +331,7 @@ impl CustomOp2 for SparseConvOp {
             if cin > 0 && cout > 0 {
                 dw.par_chunks_mut(cin * cout)
                     .zip(map.pairs.par_iter())
-                    .for_each(|(dwk, pairs)| weight_grad(x, dy, (cin, cout), pairs, dwk));
+                    .for_each(|(dwk, pairs)| weight_grad(x, dy, (cin, cout), pairs, dwk, false));
             }
             Some(Tensor::from_vec(dw, (map.kvol, cin, cout), dev)?)
         } else {
@@ -661,5 +667,115 @@ mod tests {
         assert!(sparse_conv(&x, &w, &bad(vec![(vec![0, 1], vec![0])])).is_err());
         let w3 = Tensor::zeros((1, 4, 2), DType::F32, &dev).unwrap();
         assert!(sparse_conv(&x, &w3, &bad(vec![(vec![0], vec![0])])).is_err());
+    }
+
+    /// ~10k voxels of a sphere shell (radius 40, upper half, radius jittered per voxel).
+    fn shell_coords() -> Vec<[i32; 3]> {
+        let mut rng = SplitMix64::new(42);
+        let mut c = Vec::new();
+        for z in 0..=41i32 {
+            for y in -41..=41i32 {
+                for x in -41..=41i32 {
+                    let r = ((x * x + y * y + z * z) as f64).sqrt();
+                    if (r - 40.0).abs() < 0.5 + 0.1 * (rng.unit_f64() - 0.5) {
+                        c.push([x + 64, y + 64, z + 64]);
+                    }
+                }
+            }
+        }
+        c
+    }
+
+    fn median_ms(mut f: impl FnMut(), reps: usize) -> f64 {
+        f();
+        let mut t: Vec<f64> = (0..reps)
+            .map(|_| {
+                let s = std::time::Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        t[reps / 2]
+    }
+
+    #[test]
+    #[ignore]
+    fn timing_subm3_10k_64ch() {
+        let coords = shell_coords();
+        let mut h = CoordHierarchy::new(1, coords.len(), &[(0, 3)]);
+        h.build(&coords).unwrap();
+        let n = h.level(0).len();
+        let map = ConvMap::from_kernel_map(h.submanifold(0, 3), n, n);
+        let pairs: usize = map.pairs.iter().map(|p| p.0.len()).sum();
+        println!(
+            "voxels {n}, pairs {pairs} ({:.1} per voxel incl. centre), threads {}",
+            pairs as f64 / n as f64,
+            rayon::current_num_threads()
+        );
+        let (cin, cout) = (64, 64);
+        let (x, w, r) = problem(&map, cin, cout, 5);
+        let map = Arc::new(map);
+        let reps = 9;
+        let fwd = median_ms(|| drop(sparse_conv(&x, &w, &map).unwrap()), reps);
+        let fwd_ref = median_ms(|| drop(sparse_conv_reference(&x, &w, &map).unwrap()), reps);
+        let y = sparse_conv(&x, &w, &map).unwrap();
+        let yr = sparse_conv_reference(&x, &w, &map).unwrap();
+        let l = (y * &r).unwrap().sum_all().unwrap();
+        let lr = (yr * &r).unwrap().sum_all().unwrap();
+        let bwd = median_ms(|| drop(l.backward().unwrap()), reps);
+        let bwd_ref = median_ms(|| drop(lr.backward().unwrap()), reps);
+        println!("forward  op {fwd:.2} ms, reference {fwd_ref:.2} ms");
+        println!("backward op {bwd:.2} ms, reference {bwd_ref:.2} ms");
+
+        // Breakdown of the backward: dX, and dW by rayon over offsets or sequentially with
+        // each product on the kernels' pool.
+        let xs = to_vec(&x);
+        let ws = to_vec(&w);
+        let dy = to_vec(&r);
+        let dx = median_ms(
+            || {
+                let mut dx = vec![0f32; n * cin];
+                for (k, (inp, out)) in map.pairs.iter().enumerate() {
+                    let wk = transpose(&ws[k * cin * cout..][..cin * cout], cin, cout);
+                    let pm = PackedMatrix::from_f32(cout, cin, &wk);
+                    pm.gather_matmul_scatter_add(&dy, out, inp, &mut dx, &mut []);
+                }
+            },
+            reps,
+        );
+        let mut dw = vec![0f32; map.kvol * cin * cout];
+        let dw_rayon = median_ms(
+            || {
+                dw.par_chunks_mut(cin * cout)
+                    .zip(map.pairs.par_iter())
+                    .for_each(|(d, p)| weight_grad(&xs, &dy, (cin, cout), p, d, false))
+            },
+            reps,
+        );
+        let dw_pool = median_ms(
+            || {
+                for (d, p) in dw.chunks_mut(cin * cout).zip(map.pairs.iter()) {
+                    weight_grad(&xs, &dy, (cin, cout), p, d, true)
+                }
+            },
+            reps,
+        );
+        let pmax = map.pairs.iter().map(|p| p.0.len()).max().unwrap();
+        let mut xt = vec![0f32; cin * pmax];
+        let mut g = vec![0f32; pmax * cout];
+        let gathers = median_ms(
+            || {
+                for (inp, out) in &map.pairs {
+                    let p = inp.len();
+                    gather_transposed(&xs, cin, inp, &mut xt[..cin * p]);
+                    gather_rows(&dy, cout, out, &mut g[..p * cout]);
+                }
+            },
+            reps,
+        );
+        println!(
+            "backward parts: dX {dx:.2} ms, dW rayon {dw_rayon:.2} ms, dW sequential+pool {dw_pool:.2} ms, gathers {gathers:.2} ms"
+        );
     }
 }
