@@ -13,9 +13,8 @@
 //!   `uniform(±1/√fan_in)` (fan_in = cin); layers followed by BN have no own bias.
 //! - LayerNorm: gamma 1, beta 0.
 
-use anyhow::Context;
 use econgrasp_runtime::model_format::{
-    self, arch, ArchConfig, LayerKind, LayerSpec, LayerWeights, Quantization,
+    self, ArchConfig, LayerKind, LayerSpec, LayerWeights, Quantization,
 };
 use econgrasp_runtime::nn::fold_batch_norm;
 use econgrasp_runtime::rng::SplitMix64;
@@ -90,14 +89,15 @@ impl Rng {
     }
 }
 
-/// Initialised, BN-folded weight and bias of one layer. Each layer has its own stream (seed and
-/// layer index), so a layer's values do not depend on the others.
-pub fn init_layer(spec: &LayerSpec, index: usize, seed: u64) -> LayerWeights {
+/// Initialised weight of one layer before BN folding, and its own bias (`None` for layers
+/// followed by BN; LayerNorm gives gamma and beta). Each layer has its own stream (seed and
+/// layer index), so a layer's values do not depend on the others. The trainer starts from this.
+pub fn init_unfolded(spec: &LayerSpec, index: usize, seed: u64) -> (Vec<f32>, Option<Vec<f32>>) {
     let mut rng = Rng::new(seed ^ (index as u64 + 1).wrapping_mul(0xD1B54A32D192ED03));
     let n: usize = spec.weight_shape().iter().product();
     let backbone = spec.name.starts_with("backbone.");
-    let (mut w, bias): (Vec<f32>, Option<Vec<f32>>) = match spec.kind {
-        LayerKind::LayerNorm => return (vec![1.0; spec.cout], vec![0.0; spec.cout]),
+    match spec.kind {
+        LayerKind::LayerNorm => (vec![1.0; spec.cout], Some(vec![0.0; spec.cout])),
         LayerKind::SparseTransposed => {
             let b = 1.0 / ((spec.cout * spec.kvol()) as f64).sqrt();
             ((0..n).map(|_| rng.uniform(b) as f32).collect(), None)
@@ -123,7 +123,15 @@ pub fn init_layer(spec: &LayerSpec, index: usize, seed: u64) -> LayerWeights {
             let bias = (!spec.bn).then(|| (0..spec.cout).map(|_| rng.uniform(b) as f32).collect());
             (w, bias)
         }
-    };
+    }
+}
+
+/// Initialised, BN-folded weight and bias of one layer (BN at its initial identity).
+pub fn init_layer(spec: &LayerSpec, index: usize, seed: u64) -> LayerWeights {
+    let (mut w, bias) = init_unfolded(spec, index, seed);
+    if spec.kind == LayerKind::LayerNorm {
+        return (w, bias.expect("LayerNorm beta"));
+    }
     let b = if spec.bn {
         let c = spec.cout;
         fold_batch_norm(
@@ -141,7 +149,8 @@ pub fn init_layer(spec: &LayerSpec, index: usize, seed: u64) -> LayerWeights {
     (w, b)
 }
 
-/// Writes an initialised model; returns the writer's report.
+/// Writes an initialised model through the same path as a trained one: a fresh candle network
+/// ([`crate::train::net::Net::new`], BatchNorm at identity) exported with BN folded.
 pub fn write_init(
     out: &std::path::Path,
     preset: Preset,
@@ -152,23 +161,13 @@ pub fn write_init(
         Preset::Paper => ("paper", ArchConfig::paper()),
         Preset::Edge => ("edge", ArchConfig::edge()),
     };
-    let mut header = model_format::new_header(name, &cfg, quant);
-    header.created_by = Some(format!(
-        "econgrasp-exporter {} init",
-        env!("CARGO_PKG_VERSION")
-    ));
-    header.training = Some(serde_json::json!({
+    let net = crate::train::net::Net::new(&cfg, seed)?;
+    let training = serde_json::json!({
         "kind": "random-init",
         "seed": seed,
         "init": "paper (ME kaiming_normal fan_out on sparse convs, ME uniform on transposed, PyTorch default on heads, BN folded)",
-    }));
-    let specs = arch::layers(&cfg);
-    let mut f = |s: &LayerSpec| {
-        let i = specs.iter().position(|x| x.name == s.name).unwrap();
-        init_layer(s, i, seed)
-    };
-    model_format::write_model(out, &header, &mut f)
-        .with_context(|| format!("writing {}", out.display()))
+    });
+    crate::export::write_net(out, &net, name, quant, training, "init")
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

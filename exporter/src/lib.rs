@@ -1,10 +1,12 @@
 //! econgrasp exporter: synthetic GraspNet-style data, dense and economic labels, the
 //! GraspNet-1Billion layout, evaluation with the GraspNet AP protocol, and model export.
 
+pub mod data;
 pub mod dataset;
 pub mod dense;
 pub mod economic;
 pub mod eval;
+pub mod export;
 pub mod graspnet;
 pub mod init;
 pub mod labels;

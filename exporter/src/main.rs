@@ -1,7 +1,7 @@
 //! `exporter`: data, labels, evaluation and model files for econgrasp.
 
 use clap::{Parser, Subcommand};
-use econgrasp_exporter::{dataset, eval, graspnet, init, show, synth};
+use econgrasp_exporter::{dataset, eval, export, graspnet, init, show, synth, train};
 
 #[derive(Parser)]
 #[command(
@@ -28,6 +28,10 @@ enum Cmd {
     Graspnet(graspnet::Args),
     /// Evaluate a model (or a baseline) with the GraspNet AP protocol.
     Eval(eval::Args),
+    /// Train the network in candle on a dataset's split (checkpoints, log, loss curve).
+    Train(train::command::Args),
+    /// Write a model file from a training checkpoint (BatchNorm folded; f32 or int8).
+    Export(export::Args),
 }
 
 fn main() {
@@ -39,6 +43,8 @@ fn main() {
         Cmd::Show(a) => show::run(a),
         Cmd::Graspnet(a) => graspnet::run(a),
         Cmd::Eval(a) => eval::run(a),
+        Cmd::Train(a) => train::command::command(a),
+        Cmd::Export(a) => export::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

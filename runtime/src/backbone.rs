@@ -24,15 +24,33 @@ use crate::nn::Dense;
 use crate::sparse_conv::{add_relu, OnesInputConv, SparseConv};
 use crate::voxel::VoxelError;
 
-/// Coordinate levels: strides 1, 2, 4, 8, 16.
-const LEVELS: usize = 5;
+/// The UNet's topology, the one list that the runtime's backbone, `bench` and the exporter's
+/// trainer all read: coordinate levels, which layer moves between them, which maps each uses.
+pub mod topology {
+    /// Coordinate levels: strides 1, 2, 4, 8, 16.
+    pub const LEVELS: usize = 5;
+    /// Stride-2 convolutions, level l → l + 1 (each followed by block l + 1 on level l + 1).
+    pub const DOWN_LAYERS: [&str; LEVELS - 1] = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
+    /// Transposed convolutions of the decoder, in order: `UP_LAYERS[i]` goes from level
+    /// `LEVELS − 1 − i` to `LEVELS − 2 − i` over that level's stride-2 map, then block 5 + i runs
+    /// on `cat(output, skip)`, the skip being the stem (level 0) or block `LEVELS − 2 − i`.
+    pub const UP_LAYERS: [&str; LEVELS - 1] =
+        ["convtr4p16s2", "convtr5p8s2", "convtr6p4s2", "convtr7p2s2"];
+    /// Coordinate level of each stage of [`super::STAGES`].
+    pub const STAGE_LEVEL: [usize; 10] = [0, 1, 2, 3, 4, 3, 2, 1, 0, 0];
+    /// The submanifold maps a network with stem kernel `stem_kernel` needs: (level, k).
+    pub fn submanifold_maps(stem_kernel: usize) -> Vec<(usize, usize)> {
+        let mut v = vec![(0, stem_kernel)];
+        v.extend((0..LEVELS).map(|l| (l, 3)));
+        v
+    }
+}
+use topology::{DOWN_LAYERS, LEVELS, STAGE_LEVEL, UP_LAYERS};
 
 /// Stage names, in forward order; [`BackboneWorkspace::stage`] takes these.
 pub const STAGES: [&str; 10] = [
     "stem", "block1", "block2", "block3", "block4", "block5", "block6", "block7", "block8", "final",
 ];
-/// Coordinate level of each stage.
-const STAGE_LEVEL: [usize; 10] = [0, 1, 2, 3, 4, 3, 2, 1, 0, 0];
 
 /// Timed parts of a forward pass, in order ([`BackboneWorkspace::timings`]).
 pub const TIMED: [&str; 11] = [
@@ -274,8 +292,7 @@ impl Backbone {
     pub fn new(cfg: &ArchConfig, src: &mut dyn WeightSource) -> Result<Backbone, FormatError> {
         let (spec, w, b) = request(cfg, src, "backbone.conv0p1s1")?;
         let stem = OnesInputConv::new(&spec, &w, b)?;
-        let d = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
-        let u = ["convtr4p16s2", "convtr5p8s2", "convtr6p4s2", "convtr7p2s2"];
+        let (d, u) = (DOWN_LAYERS, UP_LAYERS);
         let mut down = Vec::with_capacity(4);
         let mut enc = Vec::with_capacity(4);
         for (i, name) in d.iter().enumerate() {
@@ -581,8 +598,7 @@ impl BackboneWorkspace {
         let max_ch = max_cat.max(max_plane).max(i0);
         // Zeroed allocations: pages not touched by a frame are never committed.
         let buf = |c: usize| vec![0f32; max_voxels * c];
-        let mut subm = vec![(0, cfg.stem_kernel)];
-        subm.extend((0..LEVELS).map(|l| (l, 3)));
+        let subm = topology::submanifold_maps(cfg.stem_kernel);
         BackboneWorkspace {
             maps: CoordHierarchy::new(LEVELS, max_voxels, &subm),
             stages: widths.map(buf),

@@ -96,7 +96,7 @@ pub fn frame_flops(engine: &Engine) -> FrameFlops {
         // Stem: one add per pair and output channel (no GEMM on all-ones input).
         let stem = maps.submanifold(0, cfg.stem_kernel);
         bb.push((timed[1], pairs(stem, n(0)) * cfg.init_dim as u64));
-        let down = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
+        let down = crate::backbone::topology::DOWN_LAYERS;
         for i in 0..4 {
             let d = macs(
                 cfg,
@@ -105,7 +105,7 @@ pub fn frame_flops(engine: &Engine) -> FrameFlops {
             );
             bb.push((timed[2 + i], 2 * (d + block(i + 1, i + 1))));
         }
-        let up = ["convtr4p16s2", "convtr5p8s2", "convtr6p4s2", "convtr7p2s2"];
+        let up = crate::backbone::topology::UP_LAYERS;
         for i in 0..4 {
             let lf = 3 - i;
             let u = macs(
