@@ -113,6 +113,8 @@ pub struct Voxelized {
     pub point_rows: Vec<u32>,
     /// Level-0 rows of each sample: `[start, end)`.
     pub level0: Vec<(usize, usize)>,
+    /// Voxel coordinate of every level-0 row.
+    pub level0_coords: Vec<[i32; 3]>,
 }
 
 /// Reusable voxelization and kernel-map buffers for a batch.
@@ -139,6 +141,7 @@ impl Voxelizing {
         let mut rows = [0usize; LEVELS];
         let mut point_rows = Vec::with_capacity(samples.len() * self.cfg.num_points);
         let mut level0 = Vec::new();
+        let mut level0_coords = Vec::new();
         for s in samples {
             self.voxelizer
                 .voxelize(&s.points, self.cfg.voxel_size)
@@ -163,6 +166,7 @@ impl Voxelizing {
                     .map(|&v| base + row_of[v as usize]),
             );
             level0.push((rows[0], rows[0] + n[0]));
+            level0_coords.extend_from_slice(h.level(0).coords());
             stem.push(ConvMap::from_kernel_map(
                 h.submanifold(0, self.cfg.stem_kernel),
                 n[0],
@@ -187,6 +191,7 @@ impl Voxelizing {
             },
             point_rows,
             level0,
+            level0_coords,
         })
     }
 }

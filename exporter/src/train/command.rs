@@ -122,7 +122,20 @@ pub fn load_split(
     Ok((scenes, frames))
 }
 
+/// Every op of a step allocates its output and the step frees them all; glibc would return
+/// the large blocks to the OS and fault them in again, zeroed, next step (page faults were a
+/// quarter of a step's time). Keep freed memory in the heap instead.
+fn keep_freed_memory() {
+    // SAFETY: mallopt only changes allocator parameters; called before the training threads.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 pub fn run(a: Args) -> Result<RunSummary> {
+    keep_freed_memory();
     let (preset, cfg) = arch_of(a.preset);
     if a.batch == 0 || a.epochs == 0 {
         bail!("--batch and --epochs must be at least 1");

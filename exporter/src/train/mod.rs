@@ -7,10 +7,12 @@
 pub mod adam;
 pub mod assign;
 pub mod batch;
+pub mod batch_norm;
 pub mod checkpoint;
 pub mod command;
 pub mod loss;
 pub mod net;
+pub mod parity;
 pub mod plot;
 pub mod sparse_conv_op;
 pub mod step;

@@ -7,6 +7,7 @@
 //! Index work comes from the runtime: kernel maps ([`super::batch`]), FPS, the cylinder query and
 //! the view rotations. candle does only the differentiable arithmetic.
 
+use super::batch_norm::{tensor_batch_stats, BatchNormOp};
 use super::sparse_conv_op::{sparse_conv, ConvMap};
 use crate::init::init_unfolded;
 use candle_core::{DType, Device, Result, Tensor, Var, D};
@@ -53,34 +54,33 @@ impl Bn {
 
     /// Train mode normalises with the batch's statistics (biased variance) and moves the running
     /// ones towards them (unbiased variance), as `torch.nn.BatchNorm1d` does; eval mode uses the
-    /// running statistics.
+    /// running statistics. One fused op ([`super::batch_norm`]).
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let (mean, var) = if train && x.dim(0)? > 1 {
-            let n = x.dim(0)?;
-            let mean = x.mean_keepdim(0)?;
-            let centred = x.broadcast_sub(&mean)?;
-            let var = centred.sqr()?.mean_keepdim(0)?;
-            let (m, v) = (mean.flatten_all()?.to_vec1::<f32>()?, var.flatten_all()?.to_vec1::<f32>()?);
+        let x = x.contiguous()?;
+        let n = x.dim(0)?;
+        let (mean, var, batch_stats) = if train && n > 1 {
+            let (m, v) = tensor_batch_stats(&x)?;
             let mut s = self.stats.borrow_mut();
             let unbias = n as f32 / (n as f32 - 1.0);
             for c in 0..m.len() {
                 s.mean[c] = (1.0 - BN_MOMENTUM) * s.mean[c] + BN_MOMENTUM * m[c];
                 s.var[c] = (1.0 - BN_MOMENTUM) * s.var[c] + BN_MOMENTUM * v[c] * unbias;
             }
-            (mean, var)
+            (m, v, true)
         } else {
             let s = self.stats.borrow();
-            let c = s.mean.len();
-            (
-                Tensor::from_slice(&s.mean, (1, c), x.device())?,
-                Tensor::from_slice(&s.var, (1, c), x.device())?,
-            )
+            (s.mean.clone(), s.var.clone(), false)
         };
-        let inv = (var + BN_EPS)?.sqrt()?.recip()?;
-        x.broadcast_sub(&mean)?
-            .broadcast_mul(&inv)?
-            .broadcast_mul(self.gamma.as_tensor())?
-            .broadcast_add(self.beta.as_tensor())
+        let inv_std = var
+            .iter()
+            .map(|&v| (1.0 / (v as f64 + BN_EPS).sqrt()) as f32)
+            .collect();
+        let op = BatchNormOp {
+            mean,
+            inv_std,
+            batch_stats,
+        };
+        x.apply_op3(self.gamma.as_tensor(), self.beta.as_tensor(), op)
     }
 }
 
