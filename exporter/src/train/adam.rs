@@ -45,7 +45,10 @@ impl Adam {
             let Some(g) = grads.get(p.as_tensor()) else {
                 continue;
             };
-            let m = ((&self.m[i] * BETA1)? + (g * (1.0 - BETA1))?)?;
+            // Gradients computed from parameters carry the op graph that made them: without
+            // the detach, the moments would keep every step's graph alive.
+            let g = g.detach();
+            let m = ((&self.m[i] * BETA1)? + (&g * (1.0 - BETA1))?)?;
             let v = ((&self.v[i] * BETA2)? + (g.sqr()? * (1.0 - BETA2))?)?;
             let denom = ((&v / c2)?.sqrt()? + EPS)?;
             let upd = ((&m / c1)? / denom)?;
