@@ -1574,3 +1574,164 @@ mod eval_synth {
         std::fs::remove_dir_all(&d).ok();
     }
 }
+
+/// `exporter train` and `exporter export` on a tiny dataset built in the test: the loss falls, a
+/// stopped and resumed run ends where an uninterrupted one ends, and the exported files load in
+/// the runtime and detect.
+mod train_synth {
+    use econgrasp_exporter::dataset::TensorFile;
+    use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
+    use econgrasp_runtime::model_format::Model;
+    use std::path::{Path, PathBuf};
+    use std::process::{Command, Output};
+    use std::sync::OnceLock;
+
+    fn exe() -> &'static str {
+        env!("CARGO_BIN_EXE_exporter")
+    }
+
+    fn temp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("econgrasp-train-{tag}-{}", std::process::id()));
+        std::fs::remove_dir_all(&d).ok();
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    /// Two frames of one procedural scene, 160×90 pixels, labels at 3 cm spacing.
+    fn data() -> &'static Path {
+        static D: OnceLock<PathBuf> = OnceLock::new();
+        D.get_or_init(|| {
+            let d = temp("data");
+            let o = Command::new(exe())
+                .args(["synth", "--scenes", "1", "--views", "2", "--spacing", "0.03"])
+                .args(["--downscale", "4", "--procedural", "3", "--quiet", "--out"])
+                .arg(&d)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            d
+        })
+    }
+
+    fn run(args: &[&str]) -> Output {
+        let o = Command::new(exe()).args(args).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        o
+    }
+
+    fn train(out: &Path, extra: &[&str]) {
+        let mut a = vec!["train", "--quiet", "--batch", "2", "--data"];
+        a.push(data().to_str().unwrap());
+        a.push("--out");
+        a.push(out.to_str().unwrap());
+        a.extend_from_slice(extra);
+        run(&a);
+    }
+
+    fn losses(run: &Path) -> Vec<f64> {
+        std::fs::read_to_string(run.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap())
+            .collect()
+    }
+
+    /// Every tensor of a checkpoint, by name, as bytes.
+    fn tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
+        let f = TensorFile::open(path).unwrap();
+        let mut names = f.names();
+        names.sort();
+        names
+            .into_iter()
+            .map(|n| {
+                let b = f.raw(&n, safetensors::Dtype::F32).unwrap().1.to_vec();
+                (n, b)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_few_steps_lower_the_loss() {
+        let r = temp("loss");
+        train(&r, &["--epochs", "14"]);
+        let l = losses(&r);
+        assert_eq!(l.len(), 14, "one step per epoch of 2 frames");
+        let tail = l[l.len() - 3..].iter().sum::<f64>() / 3.0;
+        assert!(tail < 0.7 * l[0], "loss {:.3} -> {tail:.3}: {l:?}", l[0]);
+        assert!(r.join("loss.png").exists());
+        std::fs::remove_dir_all(&r).ok();
+    }
+
+    #[test]
+    fn resumed_run_ends_where_an_uninterrupted_one_ends() {
+        let (a, b) = (temp("resume-a"), temp("resume-b"));
+        train(&a, &["--epochs", "5", "--max-steps", "2"]);
+        assert_eq!(losses(&a).len(), 2);
+        train(&a, &["--epochs", "5", "--resume"]);
+        train(&b, &["--epochs", "5"]);
+        assert_eq!(losses(&a), losses(&b), "the logged losses differ");
+        let ck = "last.ckpt.safetensors";
+        let (ta, tb) = (tensors(&a.join(ck)), tensors(&b.join(ck)));
+        assert_eq!(ta.len(), tb.len());
+        for ((na, xa), (nb, xb)) in ta.iter().zip(&tb) {
+            assert_eq!(na, nb);
+            assert!(xa == xb, "{na} differs between the resumed and the uninterrupted run");
+        }
+        // A checkpoint of another run is refused on resume.
+        let o = Command::new(exe())
+            .args(["train", "--quiet", "--batch", "2", "--seed", "9", "--resume", "--data"])
+            .arg(data())
+            .arg("--out")
+            .arg(&a)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("another run"));
+        std::fs::remove_dir_all(&a).ok();
+        std::fs::remove_dir_all(&b).ok();
+    }
+
+    #[test]
+    fn exported_models_load_and_detect() {
+        let r = temp("export");
+        train(&r, &["--epochs", "2"]);
+        let ck = r.join("last.ckpt.safetensors");
+        for (name, int8) in [("m.f32.safetensors", false), ("m.int8.safetensors", true)] {
+            let out = r.join(name);
+            let mut a = vec!["export", "--json", "--ckpt", ck.to_str().unwrap()];
+            a.extend_from_slice(&["--out", out.to_str().unwrap()]);
+            if int8 {
+                a.push("--int8");
+            }
+            let o = run(&a);
+            let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+            assert_eq!(j["steps"], 2);
+            let model = Model::load(&out).unwrap();
+            assert_eq!(model.arch(), &econgrasp_runtime::model_format::ArchConfig::edge());
+            let opts = DetectOptions {
+                all_seeds: true,
+                ..DetectOptions::default()
+            };
+            let mut e = Engine::new(&model, Capacities::for_model(&model), opts).unwrap();
+            let cloud: Vec<[f32; 3]> = (0..3000)
+                .map(|i| {
+                    let t = i as f32 * 0.618;
+                    [0.1 * t.cos(), 0.1 * t.sin(), 0.6 + 0.02 * (t * 3.0).sin()]
+                })
+                .collect();
+            let g = e.detect(&cloud).unwrap();
+            assert!(!g.is_empty() && g.iter().all(|g| g.score.is_finite()));
+        }
+        // A file that is not a checkpoint is refused with the reason.
+        let o = Command::new(exe())
+            .args(["export", "--ckpt"])
+            .arg(r.join("m.f32.safetensors"))
+            .arg("--out")
+            .arg(r.join("x.safetensors"))
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("not an econgrasp training checkpoint"));
+        std::fs::remove_dir_all(&r).ok();
+    }
+}

@@ -38,9 +38,11 @@ fn tensor_slice<'a>(s: &'a Storage, l: &Layout, what: &str) -> Result<&'a [f32]>
     }
 }
 
-/// Per-channel sums of `f(row, channel)` over the rows of `[rows, c]`, in f64.
+/// Per-channel sums of `f(row, channel)` over the rows of `[rows, c]`, in f64. Chunks are
+/// summed in parallel and then added in chunk order, so the result does not depend on how the
+/// threads split the work (training runs are reproducible bit for bit).
 fn channel_sums(rows: usize, c: usize, f: impl Fn(usize, usize) -> f64 + Sync) -> Vec<f64> {
-    (0..rows.div_ceil(CHUNK_ROWS))
+    let parts: Vec<Vec<f64>> = (0..rows.div_ceil(CHUNK_ROWS))
         .into_par_iter()
         .map(|k| {
             let mut acc = vec![0f64; c];
@@ -51,13 +53,12 @@ fn channel_sums(rows: usize, c: usize, f: impl Fn(usize, usize) -> f64 + Sync) -
             }
             acc
         })
-        .reduce(
-            || vec![0f64; c],
-            |mut a, b| {
-                a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-                a
-            },
-        )
+        .collect();
+    let mut sum = vec![0f64; c];
+    for p in parts {
+        sum.iter_mut().zip(p).for_each(|(s, x)| *s += x);
+    }
+    sum
 }
 
 /// Batch mean and biased variance per channel of `x [rows, c]`.
