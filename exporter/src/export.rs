@@ -38,7 +38,9 @@ pub fn layer_weights(net: &Net, spec: &LayerSpec) -> LayerWeights {
     let mut w = f32s(l.weight.as_tensor());
     let own_bias = l.bias.as_ref().map(|b| f32s(b.as_tensor()));
     match (&l.bn, spec.kind) {
-        (_, LayerKind::LayerNorm) | (None, _) => (w, own_bias.expect("layer without BN has a bias")),
+        (_, LayerKind::LayerNorm) | (None, _) => {
+            (w, own_bias.expect("layer without BN has a bias"))
+        }
         (Some(bn), _) => {
             let s = bn.stats.borrow();
             let b = fold_batch_norm(

@@ -14,4 +14,5 @@ pub mod mesh;
 pub mod scene;
 pub mod show;
 pub mod synth;
+pub mod tabletop;
 pub mod train;

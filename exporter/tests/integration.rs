@@ -1603,7 +1603,15 @@ mod train_synth {
         D.get_or_init(|| {
             let d = temp("data");
             let o = Command::new(exe())
-                .args(["synth", "--scenes", "1", "--views", "2", "--spacing", "0.03"])
+                .args([
+                    "synth",
+                    "--scenes",
+                    "1",
+                    "--views",
+                    "2",
+                    "--spacing",
+                    "0.03",
+                ])
                 .args(["--downscale", "4", "--procedural", "3", "--quiet", "--out"])
                 .arg(&d)
                 .output()
@@ -1632,7 +1640,11 @@ mod train_synth {
         std::fs::read_to_string(run.join("log.jsonl"))
             .unwrap()
             .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap())
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"]
+                    .as_f64()
+                    .unwrap()
+            })
             .collect()
     }
 
@@ -1675,11 +1687,16 @@ mod train_synth {
         assert_eq!(ta.len(), tb.len());
         for ((na, xa), (nb, xb)) in ta.iter().zip(&tb) {
             assert_eq!(na, nb);
-            assert!(xa == xb, "{na} differs between the resumed and the uninterrupted run");
+            assert!(
+                xa == xb,
+                "{na} differs between the resumed and the uninterrupted run"
+            );
         }
         // A checkpoint of another run is refused on resume.
         let o = Command::new(exe())
-            .args(["train", "--quiet", "--batch", "2", "--seed", "9", "--resume", "--data"])
+            .args([
+                "train", "--quiet", "--batch", "2", "--seed", "9", "--resume", "--data",
+            ])
             .arg(data())
             .arg("--out")
             .arg(&a)
@@ -1707,7 +1724,10 @@ mod train_synth {
             let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
             assert_eq!(j["steps"], 2);
             let model = Model::load(&out).unwrap();
-            assert_eq!(model.arch(), &econgrasp_runtime::model_format::ArchConfig::edge());
+            assert_eq!(
+                model.arch(),
+                &econgrasp_runtime::model_format::ArchConfig::edge()
+            );
             let opts = DetectOptions {
                 all_seeds: true,
                 ..DetectOptions::default()

@@ -30,7 +30,8 @@ pub mod topology {
     /// Coordinate levels: strides 1, 2, 4, 8, 16.
     pub const LEVELS: usize = 5;
     /// Stride-2 convolutions, level l → l + 1 (each followed by block l + 1 on level l + 1).
-    pub const DOWN_LAYERS: [&str; LEVELS - 1] = ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
+    pub const DOWN_LAYERS: [&str; LEVELS - 1] =
+        ["conv1p1s2", "conv2p2s2", "conv3p4s2", "conv4p8s2"];
     /// Transposed convolutions of the decoder, in order: `UP_LAYERS[i]` goes from level
     /// `LEVELS − 1 − i` to `LEVELS − 2 − i` over that level's stride-2 map, then block 5 + i runs
     /// on `cat(output, skip)`, the skip being the stem (level 0) or block `LEVELS − 2 − i`.

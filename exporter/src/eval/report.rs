@@ -4,6 +4,7 @@
 
 use super::{Verdict, NUM_MU};
 use anyhow::{Context, Result};
+use econgrasp_runtime::grasp::Grasp;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -82,8 +83,22 @@ impl Canvas {
     }
 }
 
-/// Draws the grasps (best first, up to 10) over the depth image into a PNG.
+/// Draws the grasps (best first, up to 10) over the depth image into a PNG, coloured by verdict.
 pub fn draw_grasps(view: &DepthView, grasps: &[Verdict], path: &Path) -> Result<()> {
+    let coloured: Vec<(Grasp, [u8; 3])> = grasps
+        .iter()
+        .take(10)
+        .map(|v| (v.grasp, verdict_colour(v)))
+        .collect();
+    draw_coloured_grasps(view, &coloured, path)
+}
+
+/// Draws each grasp in its colour over the depth image into a PNG.
+pub fn draw_coloured_grasps(
+    view: &DepthView,
+    grasps: &[(Grasp, [u8; 3])],
+    path: &Path,
+) -> Result<()> {
     let (w, h) = (view.width as i64, view.height as i64);
     anyhow::ensure!(
         view.depth_mm.len() as i64 == w * h,
@@ -139,8 +154,7 @@ pub fn draw_grasps(view: &DepthView, grasps: &[Verdict], path: &Path) -> Result<
             view.fy * p[1] / p[2] + view.cy,
         )
     };
-    for v in grasps.iter().take(10) {
-        let g = &v.grasp;
+    for (g, c) in grasps {
         let at = |x: f32, y: f32| -> (f32, f32) {
             let mut p = g.translation;
             for (r, pr) in p.iter_mut().enumerate() {
@@ -148,8 +162,7 @@ pub fn draw_grasps(view: &DepthView, grasps: &[Verdict], path: &Path) -> Result<
             }
             project(p)
         };
-        let (hw, d, base) = (g.width / 2.0, g.depth, 0.02);
-        let c = verdict_colour(v);
+        let (hw, d, base, c) = (g.width / 2.0, g.depth, 0.02, *c);
         cv.line(at(-base, -hw), at(d, -hw), c);
         cv.line(at(-base, hw), at(d, hw), c);
         cv.line(at(-base, -hw), at(-base, hw), c);

@@ -79,6 +79,10 @@ mod tests {
         opt.step(&grads).unwrap();
         let v = p.as_tensor().to_vec1::<f32>().unwrap();
         assert!((v[0] - 0.9).abs() < 1e-6 && (v[1] + 1.9).abs() < 1e-6);
-        assert!((v[2] - 3.0).abs() < 1e-6, "zero gradient, no move: {}", v[2]);
+        assert!(
+            (v[2] - 3.0).abs() < 1e-6,
+            "zero gradient, no move: {}",
+            v[2]
+        );
     }
 }

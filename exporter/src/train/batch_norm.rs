@@ -99,10 +99,18 @@ impl CustomOp3 for BatchNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, g, b) = (slice(s1, l1, "x")?, slice(s2, l2, "gamma")?, slice(s3, l3, "beta")?);
+        let (x, g, b) = (
+            slice(s1, l1, "x")?,
+            slice(s2, l2, "gamma")?,
+            slice(s3, l3, "beta")?,
+        );
         let c = g.len();
         if l1.dims().len() != 2 || l1.dims()[1] != c || b.len() != c || self.mean.len() != c {
-            bail!("batch_norm: x {:?}, gamma [{c}], beta [{}]", l1.dims(), b.len());
+            bail!(
+                "batch_norm: x {:?}, gamma [{c}], beta [{}]",
+                l1.dims(),
+                b.len()
+            );
         }
         let scale: Vec<f32> = (0..c).map(|j| g[j] * self.inv_std[j]).collect();
         let shift: Vec<f32> = (0..c).map(|j| b[j] - self.mean[j] * scale[j]).collect();
@@ -162,7 +170,11 @@ impl CustomOp3 for BatchNormOp {
                 }
             });
         let to = |v: Vec<f64>| -> Result<Tensor> {
-            Tensor::from_vec(v.into_iter().map(|s| s as f32).collect::<Vec<_>>(), c, gamma.device())
+            Tensor::from_vec(
+                v.into_iter().map(|s| s as f32).collect::<Vec<_>>(),
+                c,
+                gamma.device(),
+            )
         };
         Ok((
             Some(Tensor::from_vec(dx, (rows, c), gamma.device())?),

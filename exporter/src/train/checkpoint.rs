@@ -48,13 +48,29 @@ pub fn save(path: &Path, net: &Net, opt: &Adam, meta: &Meta) -> Result<()> {
     for (layer, bn) in net.batch_norms() {
         let s = bn.stats.borrow();
         let c = s.mean.len();
-        ts.push(OwnedTensor::f32(&format!("bn.{layer}.running_mean"), vec![c], &s.mean));
-        ts.push(OwnedTensor::f32(&format!("bn.{layer}.running_var"), vec![c], &s.var));
+        ts.push(OwnedTensor::f32(
+            &format!("bn.{layer}.running_mean"),
+            vec![c],
+            &s.mean,
+        ));
+        ts.push(OwnedTensor::f32(
+            &format!("bn.{layer}.running_var"),
+            vec![c],
+            &s.var,
+        ));
     }
     for (i, (name, _)) in opt.params.iter().enumerate() {
         let dims = opt.m[i].dims().to_vec();
-        ts.push(OwnedTensor::f32(&format!("adam.m.{name}"), dims.clone(), &f32s(&opt.m[i])?));
-        ts.push(OwnedTensor::f32(&format!("adam.v.{name}"), dims, &f32s(&opt.v[i])?));
+        ts.push(OwnedTensor::f32(
+            &format!("adam.m.{name}"),
+            dims.clone(),
+            &f32s(&opt.m[i])?,
+        ));
+        ts.push(OwnedTensor::f32(
+            &format!("adam.v.{name}"),
+            dims,
+            &f32s(&opt.v[i])?,
+        ));
     }
     let mut md = HashMap::new();
     md.insert("format".to_string(), FORMAT.to_string());
@@ -83,7 +99,10 @@ pub fn load(path: &Path, lr: f64) -> Result<(Net, Adam, Meta)> {
     let read = |name: &str, dims: &[usize]| -> Result<Tensor> {
         let (shape, v) = f.f32(name).with_context(|| format!("{}", path.display()))?;
         if shape != dims {
-            bail!("{}: {name} has shape {shape:?}, expected {dims:?}", path.display());
+            bail!(
+                "{}: {name} has shape {shape:?}, expected {dims:?}",
+                path.display()
+            );
         }
         Ok(Tensor::from_vec(v, dims, &dev)?)
     };

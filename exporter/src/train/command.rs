@@ -284,7 +284,12 @@ pub fn run(a: Args) -> Result<RunSummary> {
         }
     }
     bar.finish();
-    let loss_at = |i: usize| history.get(i).and_then(|v| v["loss"].as_f64()).map(|x| x as f32);
+    let loss_at = |i: usize| {
+        history
+            .get(i)
+            .and_then(|v| v["loss"].as_f64())
+            .map(|x| x as f32)
+    };
     Ok(RunSummary {
         steps: meta.step - first_step,
         first_loss: loss_at(0),

@@ -241,16 +241,14 @@ impl Net {
             .collect()
     }
 
-    fn block(
-        &self,
-        name: &str,
-        x: &Tensor,
-        map: &Arc<ConvMap>,
-        train: bool,
-    ) -> Result<Tensor> {
+    fn block(&self, name: &str, x: &Tensor, map: &Arc<ConvMap>, train: bool) -> Result<Tensor> {
         let b = format!("backbone.{name}.0");
-        let h = self.layer(&format!("{b}.conv1")).conv(x, map, true, train)?;
-        let h = self.layer(&format!("{b}.conv2")).conv(&h, map, false, train)?;
+        let h = self
+            .layer(&format!("{b}.conv1"))
+            .conv(x, map, true, train)?;
+        let h = self
+            .layer(&format!("{b}.conv2"))
+            .conv(&h, map, false, train)?;
         let res = match self.index.get(&format!("{b}.downsample")) {
             Some(&i) => self.layers[i].dense(x, false, train)?,
             None => x.clone(),
@@ -261,7 +259,11 @@ impl Net {
     /// Backbone stages `stem, block1..block8` and the final features `[rows[0], feat_dim]` of the
     /// level-0 voxels (input features all ones). Same topology as `runtime::backbone`.
     pub fn backbone(&self, maps: &BatchMaps, train: bool) -> Result<Vec<Tensor>> {
-        let ones = Tensor::ones((maps.rows[0], self.cfg.in_channels), DType::F32, &Device::Cpu)?;
+        let ones = Tensor::ones(
+            (maps.rows[0], self.cfg.in_channels),
+            DType::F32,
+            &Device::Cpu,
+        )?;
         let mut stages = Vec::with_capacity(10);
         stages.push(
             self.layer("backbone.conv0p1s1")
@@ -298,7 +300,8 @@ impl Net {
 
     /// Graspable logits `[rows, 3]` (objectness 0-1, graspness 2) of feature rows.
     pub fn graspable(&self, feat: &Tensor) -> Result<Tensor> {
-        self.layer("graspable.conv_graspable").dense(feat, false, false)
+        self.layer("graspable.conv_graspable")
+            .dense(feat, false, false)
     }
 
     /// View head: `(view_score [S, 300], residual [S, F])`.
@@ -449,7 +452,12 @@ pub(crate) mod tests {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let base = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let dims = var.dims().to_vec();
         let scale = g.iter().fold(0f32, |a, &x| a.max(x.abs())).max(1e-3);
         let n = base.len();
@@ -527,7 +535,11 @@ pub(crate) mod tests {
         for i in 0..4 {
             let l = net.layer(&format!("{p}.msa.linears.{i}"));
             check_grad(&f, &l.weight, &format!("attention linear {i} weight"));
-            check_grad(&f, l.bias.as_ref().unwrap(), &format!("attention linear {i} bias"));
+            check_grad(
+                &f,
+                l.bias.as_ref().unwrap(),
+                &format!("attention linear {i} bias"),
+            );
         }
     }
 
@@ -545,7 +557,8 @@ pub(crate) mod tests {
         let idx = Tensor::from_vec(idx, s * ns, &Device::Cpu).unwrap();
         let xyz = rand_tensor(&mut rng, &[s, 3], 0.3);
         let f = || {
-            let (a, d, w, sc) = net.grasp_heads(feat.as_tensor(), &local, &idx, &xyz, true, None, None)?;
+            let (a, d, w, sc) =
+                net.grasp_heads(feat.as_tensor(), &local, &idx, &xyz, true, None, None)?;
             let t = Tensor::cat(&[&a, &d, &w.unsqueeze(1)?, &sc], 1)?;
             probe(&t, 10)
         };

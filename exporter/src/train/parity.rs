@@ -29,7 +29,11 @@ mod tests {
                     let (a, b) = (u() * std::f32::consts::TAU, u() * 2.0 - 1.0);
                     let r = 0.03 + 0.01 * k as f32;
                     let s = (1.0 - b * b).sqrt();
-                    [c[0] + r * s * a.cos(), c[1] + r * s * a.sin(), c[2] - r * b.abs()]
+                    [
+                        c[0] + r * s * a.cos(),
+                        c[1] + r * s * a.sin(),
+                        c[2] - r * b.abs(),
+                    ]
                 }
             })
             .collect()
@@ -63,7 +67,9 @@ mod tests {
                 s.mean[j] = (rng.unit_f64() as f32 - 0.5) * 0.2;
                 s.var[j] = 0.5 + rng.unit_f64() as f32;
             }
-            bn.gamma.set(&rand_tensor(&mut rng, &[c], 0.3).affine(1.0, 1.0).unwrap()).unwrap();
+            bn.gamma
+                .set(&rand_tensor(&mut rng, &[c], 0.3).affine(1.0, 1.0).unwrap())
+                .unwrap();
             bn.beta.set(&rand_tensor(&mut rng, &[c], 0.1)).unwrap();
         }
         let points = scene(cfg.num_points);
@@ -75,17 +81,28 @@ mod tests {
             poses: vec![],
             flipped: false,
         };
-        let vox = Voxelizing::new(&cfg).run(std::slice::from_ref(&sample)).unwrap();
+        let vox = Voxelizing::new(&cfg)
+            .run(std::slice::from_ref(&sample))
+            .unwrap();
         let stages = net.backbone(&vox.maps, false).unwrap();
 
         let dir = std::env::temp_dir().join(format!("econgrasp-parity-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("edge.f32.safetensors");
-        write_net(&path, &net, "edge", Quantization::F32, serde_json::json!({}), "test").unwrap();
+        write_net(
+            &path,
+            &net,
+            "edge",
+            Quantization::F32,
+            serde_json::json!({}),
+            "test",
+        )
+        .unwrap();
         let model = Model::load(&path).unwrap();
         let backbone = Backbone::new(&cfg, &mut &model).unwrap();
         let mut bws = BackboneWorkspace::new(&cfg, cfg.num_points);
-        let mut voxelizer = econgrasp_runtime::voxel::Voxelizer::new(cfg.num_points, cfg.num_points);
+        let mut voxelizer =
+            econgrasp_runtime::voxel::Voxelizer::new(cfg.num_points, cfg.num_points);
         voxelizer.voxelize(&points, cfg.voxel_size).unwrap();
         let coords = voxelizer.coords().to_vec();
         backbone.forward(&mut bws, &coords).unwrap();
@@ -97,11 +114,18 @@ mod tests {
         }
         // The final features, matched by coordinate (the runtime's are in input order).
         let f = cfg.feat_dim;
-        let row: HashMap<[i32; 3], usize> =
-            vox.level0_coords.iter().enumerate().map(|(r, &c)| (c, r)).collect();
+        let row: HashMap<[i32; 3], usize> = vox
+            .level0_coords
+            .iter()
+            .enumerate()
+            .map(|(r, &c)| (c, r))
+            .collect();
         let fin = stages[9].flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let (rc, rf) = bws.stage("final").unwrap();
-        let got: Vec<f32> = rc.iter().flat_map(|c| fin[row[c] * f..][..f].to_vec()).collect();
+        let got: Vec<f32> = rc
+            .iter()
+            .flat_map(|c| fin[row[c] * f..][..f].to_vec())
+            .collect();
         assert_close(&got, rf, "final");
 
         // Heads on FPS seeds over every point, each side from its own backbone's features.
@@ -111,7 +135,10 @@ mod tests {
         let seed_xyz: Vec<[f32; 3]> = seeds.iter().map(|&i| points[i as usize]).collect();
         let seed_rows: Vec<u32> = seeds.iter().map(|&i| vox.point_rows[i as usize]).collect();
         let seed_feat = stages[9]
-            .index_select(&Tensor::from_vec(seed_rows, seeds.len(), &Device::Cpu).unwrap(), 0)
+            .index_select(
+                &Tensor::from_vec(seed_rows, seeds.len(), &Device::Cpu).unwrap(),
+                0,
+            )
             .unwrap();
         let inverse = voxelizer.inverse();
         let runtime_feat: Vec<f32> = seeds
@@ -124,17 +151,36 @@ mod tests {
         let (view_score, views, [a, d, w, sc]) = heads_eval(&net, &seed_feat, &seed_xyz).unwrap();
         let m = seed_xyz.len();
         let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_close(&v(&view_score), &hws.view_score[..m * cfg.num_views], "view scores");
-        let same_views = views.iter().zip(&hws.view).filter(|(a, b)| **a == **b as usize).count();
-        assert!(same_views >= m - 2, "views agree on {same_views} of {m} seeds");
+        assert_close(
+            &v(&view_score),
+            &hws.view_score[..m * cfg.num_views],
+            "view scores",
+        );
+        let same_views = views
+            .iter()
+            .zip(&hws.view)
+            .filter(|(a, b)| **a == **b as usize)
+            .count();
+        assert!(
+            same_views >= m - 2,
+            "views agree on {same_views} of {m} seeds"
+        );
         // Head outputs where both sides grouped in the same view frame.
         let (na, nd) = (cfg.angle_classes(), cfg.depth_classes());
         let (ga, gd, gw, gs) = (v(&a), v(&d), v(&w), v(&sc));
         let mut compared = 0;
         for i in (0..m).filter(|&i| views[i] == hws.view[i] as usize) {
             let class = |x: &[f32], k: usize| argmax(&x[i * k..(i + 1) * k]);
-            assert_eq!(class(&ga, na), class(&hws.angle, na), "angle class, seed {i}");
-            assert_eq!(class(&gd, nd), class(&hws.depth, nd), "depth class, seed {i}");
+            assert_eq!(
+                class(&ga, na),
+                class(&hws.angle, na),
+                "angle class, seed {i}"
+            );
+            assert_eq!(
+                class(&gd, nd),
+                class(&hws.depth, nd),
+                "depth class, seed {i}"
+            );
             compared += 1;
         }
         assert!(compared > 0);

@@ -49,7 +49,9 @@ pub fn pick_seeds(
 pub fn sample_view(scores: &[f32], u: f64) -> usize {
     let (lo, hi) = scores
         .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| {
+            (a.min(x), b.max(x))
+        });
     let w: Vec<f64> = scores
         .iter()
         .map(|&s| ((s - lo) / (hi - lo + 1e-8)) as f64)
@@ -195,9 +197,8 @@ pub fn forward_train(
         .collect();
     let p = obj_label.len();
     let s_all = b * m;
-    let cat_a = |f: &dyn Fn(&Assignment) -> Vec<f32>| -> Vec<f32> {
-        assigned.iter().flat_map(f).collect()
-    };
+    let cat_a =
+        |f: &dyn Fn(&Assignment) -> Vec<f32>| -> Vec<f32> { assigned.iter().flat_map(f).collect() };
     let view_label = cat_a(&|a| a.view_graspness.clone());
     let angle_label: Vec<u32> = assigned.iter().flat_map(|a| a.angle.clone()).collect();
     let depth_label: Vec<u32> = assigned.iter().flat_map(|a| a.depth.clone()).collect();
@@ -278,7 +279,13 @@ pub fn group(
         let r = &rots[k * m..(k + 1) * m];
         let ix = &mut idx[k * m * ns..(k + 1) * m * ns];
         cyl.query(xyz, xyz, r, ix);
-        cyl.local_xyz(xyz, xyz, r, ix, &mut local[k * m * ns * 3..(k + 1) * m * ns * 3]);
+        cyl.local_xyz(
+            xyz,
+            xyz,
+            r,
+            ix,
+            &mut local[k * m * ns * 3..(k + 1) * m * ns * 3],
+        );
         for v in ix.iter_mut() {
             *v += (k * m) as u32;
         }
