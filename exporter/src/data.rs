@@ -1,7 +1,7 @@
-//! Reading an `exporter synth` dataset for training: the split lists of `dataset.json`, each
-//! scene's economic labels and object ids, and each frame's cropped cloud with its per-point
-//! labels (objectness from the segmentation, point graspness) and object poses. File layout and
-//! tensor names: [`crate::dataset`].
+//! Reading an `exporter synth` dataset, for training and evaluation alike: `dataset.json` and
+//! its split lists, each scene's economic labels and object ids, and each frame file (depth,
+//! workspace crop, intrinsics, poses), with the per-point labels training needs (objectness from
+//! the segmentation, point graspness). File layout and tensor names: [`crate::dataset`].
 
 use crate::dataset::TensorFile;
 use crate::labels::EconomicLabels;
@@ -15,7 +15,8 @@ pub fn read_info(dir: &Path) -> Result<serde_json::Value> {
     let p = dir.join("dataset.json");
     let text = std::fs::read_to_string(&p).with_context(|| {
         format!(
-            "{}: not an `exporter synth` dataset (no dataset.json)",
+            "{}: not an `exporter synth` dataset (no dataset.json) nor a fixture folder \
+             (no eval_golden.safetensors)",
             dir.display()
         )
     })?;
@@ -104,53 +105,109 @@ pub struct LabelledFrame {
     pub object_poses: Vec<[[f32; 4]; 3]>,
 }
 
+/// The arrays of one frame file that every reader uses.
+pub struct FrameFile {
+    pub file: TensorFile,
+    pub width: usize,
+    pub height: usize,
+    /// Millimetres, row-major; 0 = no return.
+    pub depth: Vec<u16>,
+    /// GraspNet's workspace crop, as a 0/1 mask.
+    pub workspace: Vec<u8>,
+    pub intrinsics: Intrinsics,
+    /// Object → camera, row-major 4×4, one per scene object.
+    pub object_poses: Vec<[f32; 16]>,
+}
+
+impl FrameFile {
+    pub fn open(path: &Path, num_objects: usize) -> Result<FrameFile> {
+        let f = TensorFile::open(path)?;
+        let (ds, depth) = f.u16("depth")?;
+        ensure!(ds.len() == 2, "depth has shape {ds:?}, expected [H, W]");
+        let (height, width) = (ds[0], ds[1]);
+        let (ws, mask) = f.bool("workspace")?;
+        ensure!(ws == ds, "workspace has shape {ws:?}, depth {ds:?}");
+        let (_, k) = f.f32("intrinsics")?;
+        ensure!(k.len() == 9, "intrinsics: {} floats, expected 9", k.len());
+        let intrinsics = Intrinsics {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+        };
+        intrinsics.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let (ps, op) = f.f32("object_poses")?;
+        ensure!(
+            ps.first() == Some(&num_objects) && op.len() == num_objects * 16,
+            "object_poses has shape {ps:?}, the scene has {num_objects} objects"
+        );
+        let object_poses = op
+            .chunks_exact(16)
+            .map(|m| m.try_into().expect("16 floats"))
+            .collect();
+        Ok(FrameFile {
+            file: f,
+            width,
+            height,
+            depth,
+            workspace: mask.iter().map(|&b| b as u8).collect(),
+            intrinsics,
+            object_poses,
+        })
+    }
+
+    /// The depth image back-projected inside the workspace (valid pixels, row-major order): the
+    /// cloud `runtime detect --workspace-mask` gets.
+    pub fn cloud(&self) -> Vec<[f32; 3]> {
+        let (w, h) = (self.width, self.height);
+        let mut cloud = vec![[0f32; 3]; w * h];
+        let k = &self.intrinsics;
+        let n = depth_to_points_into(
+            &self.depth,
+            w,
+            h,
+            k,
+            1000.0,
+            Some(&self.workspace),
+            &mut cloud,
+        );
+        cloud.truncate(n);
+        cloud
+    }
+}
+
 pub fn read_labelled_frame(path: &Path, num_objects: usize) -> Result<LabelledFrame> {
-    let f = TensorFile::open(path)?;
-    let (ds, depth) = f.u16("depth")?;
-    ensure!(ds.len() == 2, "depth has shape {ds:?}, expected [H, W]");
-    let (h, w) = (ds[0], ds[1]);
-    let (ws, mask) = f.bool("workspace")?;
-    ensure!(ws == ds, "workspace has shape {ws:?}, depth {ds:?}");
+    let ff = FrameFile::open(path, num_objects)?;
+    let f = &ff.file;
     let (ss, seg) = f.u8("seg")?;
-    ensure!(ss == ds, "seg has shape {ss:?}, depth {ds:?}");
-    let (_, k) = f.f32("intrinsics")?;
-    ensure!(k.len() == 9, "intrinsics: {} floats, expected 9", k.len());
-    let intr = Intrinsics {
-        fx: k[0],
-        fy: k[4],
-        cx: k[2],
-        cy: k[5],
-    };
-    intr.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    ensure!(
+        ss == [ff.height, ff.width],
+        "seg has shape {ss:?}, depth [{}, {}]",
+        ff.height,
+        ff.width
+    );
     let (_, graspness) = f.f32("graspness")?;
-    let index = u32s(&f, "cloud_index")?;
+    let index = u32s(f, "cloud_index")?;
     ensure!(
         index.len() == graspness.len(),
         "cloud_index has {} entries, graspness {}",
         index.len(),
         graspness.len()
     );
-    let mask8: Vec<u8> = mask.iter().map(|&b| b as u8).collect();
-    let mut cloud = vec![[0f32; 3]; w * h];
-    let n = depth_to_points_into(&depth, w, h, &intr, 1000.0, Some(&mask8), &mut cloud);
-    cloud.truncate(n);
+    let cloud = ff.cloud();
     ensure!(
-        n == index.len(),
+        cloud.len() == index.len(),
         "{} cropped points, but graspness for {}",
-        n,
+        cloud.len(),
         index.len()
     );
     let objectness = index
         .iter()
         .map(|&p| seg.get(p as usize).map_or(0, |&s| (s > 0) as u8))
         .collect();
-    let (ps, op) = f.f32("object_poses")?;
-    ensure!(
-        ps.first() == Some(&num_objects) && op.len() == num_objects * 16,
-        "object_poses has shape {ps:?}, the scene has {num_objects} objects"
-    );
-    let object_poses = op
-        .chunks_exact(16)
+    let object_poses = ff
+        .object_poses
+        .iter()
         .map(|m| std::array::from_fn(|r| std::array::from_fn(|c| m[r * 4 + c])))
         .collect();
     Ok(LabelledFrame {

@@ -297,6 +297,10 @@ pub struct LabelsArgs {
     /// dense size is only the GraspNet-layout estimate from the label point counts.
     #[arg(long)]
     pub dense: bool,
+    /// Also time what a loader reads per batch of 4 training frames, economic against dense
+    /// labels, over this many batches (`economy`).
+    #[arg(long)]
+    pub loading: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -403,8 +407,16 @@ pub fn label_bytes(dir: &Path, require_dense: bool) -> Result<LabelBytes> {
 
 pub fn run_labels(a: LabelsArgs) -> Result<()> {
     let r = label_bytes(&a.data, a.dense)?;
+    let loading = match a.loading {
+        Some(n) => Some(crate::economy::measure(&a.data, n.max(1), 4)?),
+        None => None,
+    };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        let mut j = serde_json::to_value(&r)?;
+        if let Some(l) = &loading {
+            j["loading"] = serde_json::to_value(l)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&j)?);
         return Ok(());
     }
     let mb = |b: u64| b as f64 / 1e6;
@@ -427,6 +439,24 @@ pub fn run_labels(a: LabelsArgs) -> Result<()> {
         mb(r.graspnet_dense_bytes),
         r.ratio_graspnet
     );
+    if let Some(l) = loading {
+        println!(
+            "per batch of {} frames (median of {}): frames {:.1} ms, economic labels {:.1} ms, \
+             dense labels {:.1} ms ({:.1}x)",
+            l.batch,
+            l.batches,
+            l.frames_ms,
+            l.economic_labels_ms,
+            l.dense_labels_ms,
+            l.dense_labels_ms / l.economic_labels_ms.max(1e-9)
+        );
+        println!(
+            "decoded labels of the train split: economic {:.1} MB, dense {:.1} MB ({} objects)",
+            mb(l.economic_resident_bytes),
+            mb(l.dense_resident_bytes),
+            l.dense_objects
+        );
+    }
     Ok(())
 }
 

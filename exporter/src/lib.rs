@@ -5,6 +5,7 @@ pub mod data;
 pub mod dataset;
 pub mod dense;
 pub mod economic;
+pub mod economy;
 pub mod eval;
 pub mod export;
 pub mod graspnet;

@@ -24,10 +24,8 @@ use crate::mesh::{Family, Mesh};
 use anyhow::{bail, ensure, Context, Result};
 use econgrasp_runtime::grasp::Grasp;
 use econgrasp_runtime::gripper;
-use econgrasp_runtime::input::{depth_to_points_into, Intrinsics};
 use econgrasp_runtime::views::view_rotation;
 use nalgebra::Matrix3;
-use safetensors::Dtype;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -200,25 +198,6 @@ fn procedural(name: &str) -> Option<(Family, u64)> {
         .map(|&f| (f, seed))
 }
 
-fn read_json(dir: &Path) -> Result<serde_json::Value> {
-    let p = dir.join("dataset.json");
-    let text = std::fs::read_to_string(&p).with_context(|| {
-        format!(
-            "{}: not an `exporter synth` dataset (no dataset.json) nor a fixture folder \
-             (no eval_golden.safetensors)",
-            dir.display()
-        )
-    })?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
-}
-
-fn u32s(f: &TensorFile, name: &str) -> Result<Vec<u32>> {
-    let (_, d) = f.raw(name, Dtype::U32)?;
-    Ok(d.chunks_exact(4)
-        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
-}
-
 /// Evenly spaced view indices: `n` of `total` (all when `n ≥ total`).
 pub fn spread_views(total: usize, n: Option<usize>) -> Vec<usize> {
     match n {
@@ -236,7 +215,7 @@ pub fn load(dir: &Path, split: Split, camera: Camera, opt: &LoadOptions) -> Resu
             dir.display()
         );
     }
-    let info = read_json(dir)?;
+    let info = crate::data::read_info(dir)?;
     let splits = info["splits"]
         .as_array()
         .context("dataset.json: no `splits` list")?;
@@ -296,7 +275,7 @@ fn load_scene(
     opt: &LoadOptions,
 ) -> Result<SceneData> {
     let sf = TensorFile::open(&sd.join("scene.safetensors"))?;
-    let ids = u32s(&sf, "object_ids")?;
+    let ids = crate::data::u32s(&sf, "object_ids")?;
     let (cs, _) = sf.f32("camera_poses")?;
     let num_views = cs.first().copied().unwrap_or(0);
     let mut objects = Vec::with_capacity(ids.len());
@@ -336,36 +315,16 @@ fn load_scene(
 
 /// One frame file: cloud (workspace-masked), depth, poses, table.
 pub fn read_frame(path: &Path, num_objects: usize) -> Result<FrameData> {
-    let f = TensorFile::open(path)?;
-    let (ds, depth) = f.u16("depth")?;
-    ensure!(ds.len() == 2, "depth has shape {ds:?}, expected [H, W]");
-    let (h, w) = (ds[0], ds[1]);
-    let (ws, mask) = f.bool("workspace")?;
-    ensure!(ws == ds, "workspace has shape {ws:?}, depth {ds:?}");
-    let (_, k) = f.f32("intrinsics")?;
-    ensure!(k.len() == 9, "intrinsics: {} floats, expected 9", k.len());
-    let intr = Intrinsics {
-        fx: k[0],
-        fy: k[4],
-        cx: k[2],
-        cy: k[5],
-    };
-    intr.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (_, cam) = f.f32("camera_pose")?;
+    let ff = crate::data::FrameFile::open(path, num_objects)?;
+    let (_, cam) = ff.file.f32("camera_pose")?;
     let camera_to_table = RigidPose::from_row_major(&cam)?;
-    let (ps, op) = f.f32("object_poses")?;
-    ensure!(
-        ps.first() == Some(&num_objects) && op.len() == num_objects * 16,
-        "object_poses has shape {ps:?}, the scene has {num_objects} objects"
-    );
-    let poses = op
-        .chunks_exact(16)
-        .map(RigidPose::from_row_major)
+    let poses = ff
+        .object_poses
+        .iter()
+        .map(|m| RigidPose::from_row_major(m))
         .collect::<Result<Vec<_>>>()?;
-    let mask: Vec<u8> = mask.iter().map(|&b| b as u8).collect();
-    let mut cloud = vec![[0f32; 3]; w * h];
-    let n = depth_to_points_into(&depth, w, h, &intr, 1000.0, Some(&mask), &mut cloud);
-    cloud.truncate(n);
+    let cloud = ff.cloud();
+    let k = ff.intrinsics;
     Ok(FrameData {
         name: String::new(),
         split: String::new(),
@@ -373,10 +332,10 @@ pub fn read_frame(path: &Path, num_objects: usize) -> Result<FrameData> {
         table: OwnedTable::CameraToTable(camera_to_table),
         cloud,
         depth: Some(OwnedDepth {
-            width: w as u32,
-            height: h as u32,
-            depth_mm: depth,
-            k: [intr.fx, intr.fy, intr.cx, intr.cy],
+            width: ff.width as u32,
+            height: ff.height as u32,
+            depth_mm: ff.depth,
+            k: [k.fx, k.fy, k.cx, k.cy],
         }),
         given: None,
     })
