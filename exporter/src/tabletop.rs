@@ -86,7 +86,7 @@ pub fn fit_table(cloud: &[[f32; 3]]) -> Option<Plane> {
             u[0] * v[1] - u[1] * v[0],
         ];
         let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-        if !(len > 1e-9) {
+        if len.is_nan() || len <= 1e-9 {
             continue;
         }
         let mut n = n.map(|x| x / len);

@@ -430,11 +430,11 @@ mod tests {
             assert_eq!(a.view_rot[k], view_rotation(v, 0.0));
         }
         let p = [1usize, 2, 0];
-        for k in 0..3 {
+        for (k, &pk) in p.iter().enumerate() {
             for j in 0..NUM_VIEWS {
                 assert_eq!(
                     a.view_graspness[k * NUM_VIEWS + j],
-                    (p[k] * 1000 + j) as f32
+                    (pk * 1000 + j) as f32
                 );
             }
         }

@@ -99,12 +99,15 @@ pub struct RunSummary {
     pub seconds: f64,
 }
 
+/// (scene index, frame index) of every training frame.
+pub type FrameList = Vec<(usize, usize)>;
+
 /// The scenes of a split, and every (scene, frame) pair of it.
 pub fn load_split(
     data: &Path,
     split: &str,
     max_frames: Option<usize>,
-) -> Result<(Vec<SceneRecord>, Vec<(usize, usize)>)> {
+) -> Result<(Vec<SceneRecord>, FrameList)> {
     let mut scenes = Vec::new();
     let mut frames = Vec::new();
     for id in split_scenes(data, split)? {

@@ -1,5 +1,5 @@
 //! The loss curve as a PNG, drawn by hand (no font or plotting library): log-scale y with a
-//! grey line at every power of ten, x = step, one coloured line per loss term, each a moving
+//! grey line at every power of ten (the longer tick on the y axis marks 1), x = step, one coloured line per loss term, each a moving
 //! average over 25 steps. Colours (also in the model card): black total, blue 100·view, green
 //! 10·graspness, orange objectness, red angle + depth + score, purple 10·width; vertical grey
 //! lines mark epochs.
@@ -52,7 +52,7 @@ pub fn draw(path: &Path, series: &[Vec<f32>], epoch_steps: &[usize]) -> Result<(
     let (llo, lhi) = (lo.log10().floor(), hi.log10().ceil());
     let (pw, ph) = (w - l - r, h - t - b);
     let ymap = |v: f32| -> usize {
-        let f = ((v.max(lo).log10() - llo) / (lhi - llo)).clamp(0.0, 1.0);
+        let f = ((v.max(1e-30).log10() - llo) / (lhi - llo)).clamp(0.0, 1.0);
         t + ph - (f * ph as f32) as usize
     };
     let xmap = |i: usize| l + i * (pw - 1) / (n - 1);
