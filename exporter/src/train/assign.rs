@@ -432,10 +432,7 @@ mod tests {
         let p = [1usize, 2, 0];
         for (k, &pk) in p.iter().enumerate() {
             for j in 0..NUM_VIEWS {
-                assert_eq!(
-                    a.view_graspness[k * NUM_VIEWS + j],
-                    (pk * 1000 + j) as f32
-                );
+                assert_eq!(a.view_graspness[k * NUM_VIEWS + j], (pk * 1000 + j) as f32);
             }
         }
     }

@@ -259,7 +259,7 @@ pub fn run(a: Args) -> Result<RunSummary> {
             "loss": total_loss, "objectness": tm.objectness, "graspness": tm.graspness,
             "view": tm.view, "angle": tm.angle, "depth": tm.depth, "score": tm.score,
             "width": tm.width, "valid_seeds": fwd.seeds_valid, "seeds": fwd.seeds,
-            "voxels": v.maps.rows[0],
+            "voxels": v.maps.rows[0], "accuracy": fwd.accuracy,
             "ms": {"load": ms(times.load), "assign": ms(times.assign), "forward": ms(times.forward),
                    "backward": ms(times.backward), "optimizer": ms(times.optimizer)},
         });

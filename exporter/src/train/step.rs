@@ -37,9 +37,10 @@ pub fn pick_seeds(
     let mut seeds = Seeds::new();
     fps.sample(points, &cand, m, &mut seeds);
     let mut v: Vec<u32> = seeds.iter().copied().collect();
-    // FPS returns m seeds when it has at least one candidate; pad defensively all the same.
-    while v.len() < m {
-        v.push(v[v.len() % v.len().max(1)]);
+    // FPS repeats picks once the candidates run out, so it returns m seeds (m ≤ MAX_SEEDS);
+    // should it return fewer, repeat them in order, as it would.
+    for i in 0..m.saturating_sub(v.len()) {
+        v.push(v[i]);
     }
     v
 }
@@ -86,6 +87,38 @@ pub struct Forward {
     pub assign: Duration,
     pub seeds_valid: usize,
     pub seeds: usize,
+    /// How often the heads' argmax equals the label, over the valid seeds whose view has a
+    /// grasp (score > 0): the seeds that decide the grasps at test time.
+    pub accuracy: HeadAccuracy,
+}
+
+#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
+pub struct HeadAccuracy {
+    pub positive_seeds: usize,
+    pub angle: usize,
+    pub depth: usize,
+    pub score: usize,
+}
+
+fn head_accuracy(
+    heads: [&Tensor; 3],
+    labels: [&[u32]; 2],
+    score: &[f32],
+    valid: &[f32],
+) -> Result<HeadAccuracy> {
+    let rows = |t: &Tensor| -> Result<(Vec<f32>, usize)> {
+        Ok((t.flatten_all()?.to_vec1::<f32>()?, t.dim(1)?))
+    };
+    let ((a, na), (d, nd), (sc, ns)) = (rows(heads[0])?, rows(heads[1])?, rows(heads[2])?);
+    let mut acc = HeadAccuracy::default();
+    for i in (0..valid.len()).filter(|&i| valid[i] > 0.0 && score[i] > 0.0) {
+        let class = |x: &[f32], k: usize| argmax(&x[i * k..(i + 1) * k]);
+        acc.positive_seeds += 1;
+        acc.angle += (class(&a, na) == labels[0][i] as usize) as usize;
+        acc.depth += (class(&d, nd) == labels[1][i] as usize) as usize;
+        acc.score += (class(&sc, ns) as u32 == super::loss::score_class(score[i] as f64)) as usize;
+    }
+    Ok(acc)
 }
 
 /// Forward of a training batch with its losses.
@@ -207,6 +240,12 @@ pub fn forward_train(
     let valid = cat_a(&|a| a.valid.iter().map(|&v| v as u8 as f32).collect());
     let seeds_valid = valid.iter().filter(|&&v| v > 0.0).count();
 
+    let accuracy = head_accuracy(
+        [&angle, &depth, &score],
+        [&angle_label, &depth_label],
+        &score_label,
+        &valid,
+    )?;
     let t = |v: Vec<f32>, len: usize| Tensor::from_vec(v, len, &dev);
     let tu = |v: Vec<u32>, len: usize| Tensor::from_vec(v, len, &dev);
     let objectness = logits.narrow(1, 0, 2)?;
@@ -241,6 +280,7 @@ pub fn forward_train(
         assign: assign_time,
         seeds_valid,
         seeds: s_all,
+        accuracy,
     })
 }
 
