@@ -3,7 +3,7 @@ r"""Side-by-side `runtime bench` rounds: every model x kernel path x thread coun
 order, then one Markdown table of the per-round p50/p99, peak RSS and allocations.
 
     python3 benches/latency.py --runtime target/release/runtime --data ../shared/data/graspnet_example \
-        --model models/edge-init.int8.safetensors --model /tmp/paper-int8.safetensors \
+        --model models/edge.int8.safetensors --model /tmp/paper-int8.safetensors \
         --model /tmp/paper-f32.safetensors --kernels amx,avx512 --threads 1,2 --rounds 3
 
 f32 models run on the AVX-512 f32 kernel whatever the int8 path, so they are run once per

@@ -790,7 +790,7 @@ mod tests {
         );
         let edge = concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../models/edge-init.int8.safetensors"
+            "/../models/edge.int8.safetensors"
         );
         let model = Model::load(std::path::Path::new(edge)).unwrap();
         let mut e = Engine::new(&model, Capacities::for_model(&model), opts).unwrap();
