@@ -153,10 +153,14 @@ pub fn run(a: Args) -> Result<RunSummary> {
 
     let (net, mut opt, mut meta) = if a.resume && ckpt.exists() {
         let (net, opt, meta) = checkpoint::load(&ckpt, a.lr)?;
-        if meta.arch != cfg || meta.seed != a.seed || meta.batch != a.batch {
+        if meta.arch != cfg
+            || meta.seed != a.seed
+            || meta.batch != a.batch
+            || meta.frames != frames.len()
+        {
             bail!(
-                "{}: the checkpoint is of another run (preset, seed or batch differ); resume with \
-                 the same arguments or use a new --out",
+                "{}: the checkpoint is of another run (preset, seed, batch or training frames \
+                 differ); resume with the same arguments or use a new --out",
                 ckpt.display()
             );
         }
