@@ -37,21 +37,31 @@ pub fn verdict_colour(v: &Verdict) -> [u8; 3] {
     }
 }
 
-struct Canvas {
-    w: i64,
-    h: i64,
-    rgb: Vec<u8>,
+/// An RGB picture to draw lines on (also the training loss curve's).
+pub(crate) struct Canvas {
+    pub w: i64,
+    pub h: i64,
+    pub rgb: Vec<u8>,
 }
 
 impl Canvas {
-    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
+    /// A `w × h` canvas filled with one colour.
+    pub fn filled(w: usize, h: usize, c: [u8; 3]) -> Canvas {
+        Canvas {
+            w: w as i64,
+            h: h as i64,
+            rgb: c.repeat(w * h),
+        }
+    }
+
+    pub fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
         if x >= 0 && y >= 0 && x < self.w && y < self.h {
             let i = ((y * self.w + x) * 3) as usize;
             self.rgb[i..i + 3].copy_from_slice(&c);
         }
     }
     /// A 2-pixel line (Bresenham, doubled).
-    fn line(&mut self, a: (f32, f32), b: (f32, f32), c: [u8; 3]) {
+    pub fn line(&mut self, a: (f32, f32), b: (f32, f32), c: [u8; 3]) {
         if !(a.0.is_finite() && a.1.is_finite() && b.0.is_finite() && b.1.is_finite()) {
             return;
         }
@@ -168,13 +178,20 @@ pub fn draw_coloured_grasps(
         cv.line(at(-base, -hw), at(-base, hw), c);
         cv.line(at(-base, 0.0), at(-base - 0.04, 0.0), c);
     }
-    let file =
-        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), view.width, view.height);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&cv.rgb)?;
-    Ok(())
+    cv.write_png(path)
+}
+
+impl Canvas {
+    pub fn write_png(&self, path: &Path) -> Result<()> {
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut enc =
+            png::Encoder::new(std::io::BufWriter::new(file), self.w as u32, self.h as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.write_header()?.write_image_data(&self.rgb)?;
+        Ok(())
+    }
 }
 
 /// One row of the results table.

@@ -7,7 +7,8 @@
 //! dependence on x: `dx = γ·s/R · (R·dy − Σdy − x̂·Σ(dy·x̂))`, with `s = 1/√(σ² + ε)`. Eval mode
 //! uses given statistics: `dx = γ·s·dy`. In both, `dγ = Σ dy·x̂`, `dβ = Σ dy`.
 
-use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use super::cpu::{f32_slice, storage_f32};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Rows per parallel chunk of the channel sums.
@@ -19,23 +20,6 @@ pub struct BatchNormOp {
     pub inv_std: Vec<f32>,
     /// Whether the statistics are the batch's own (their gradient then flows to x).
     pub batch_stats: bool,
-}
-
-fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("batch_norm: {what} must be f32");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        bail!("batch_norm: {what} must be contiguous");
-    };
-    Ok(&v[a..b])
-}
-
-fn tensor_slice<'a>(s: &'a Storage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match s {
-        Storage::Cpu(c) => slice(c, l, what),
-        _ => bail!("batch_norm: {what} must be on the CPU"),
-    }
 }
 
 /// Per-channel sums of `f(row, channel)` over the rows of `[rows, c]`, in f64. Chunks are
@@ -82,7 +66,7 @@ pub fn tensor_batch_stats(x: &Tensor) -> Result<(Vec<f32>, Vec<f32>)> {
     let x = x.contiguous()?;
     let c = x.dim(1)?;
     let (s, l) = x.storage_and_layout();
-    Ok(batch_stats(tensor_slice(&s, l, "x")?, c))
+    Ok(batch_stats(storage_f32(&s, l, "batch_norm: x")?, c))
 }
 
 impl CustomOp3 for BatchNormOp {
@@ -100,9 +84,9 @@ impl CustomOp3 for BatchNormOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (x, g, b) = (
-            slice(s1, l1, "x")?,
-            slice(s2, l2, "gamma")?,
-            slice(s3, l3, "beta")?,
+            f32_slice(s1, l1, "batch_norm: x")?,
+            f32_slice(s2, l2, "batch_norm: gamma")?,
+            f32_slice(s3, l3, "batch_norm: beta")?,
         );
         let c = g.len();
         if l1.dims().len() != 2 || l1.dims()[1] != c || b.len() != c || self.mean.len() != c {
@@ -139,9 +123,9 @@ impl CustomOp3 for BatchNormOp {
         let (xs, xl) = xt.storage_and_layout();
         let (gs, gl) = gt.storage_and_layout();
         let (ds, dl) = dyt.storage_and_layout();
-        let x = tensor_slice(&xs, xl, "x")?;
-        let g = tensor_slice(&gs, gl, "gamma")?;
-        let dy = tensor_slice(&ds, dl, "grad")?;
+        let x = storage_f32(&xs, xl, "batch_norm: x")?;
+        let g = storage_f32(&gs, gl, "batch_norm: gamma")?;
+        let dy = storage_f32(&ds, dl, "batch_norm: grad")?;
         let c = g.len();
         let rows = x.len() / c;
         let (mean, inv) = (&self.mean, &self.inv_std);

@@ -10,6 +10,7 @@ pub mod batch;
 pub mod batch_norm;
 pub mod checkpoint;
 pub mod command;
+pub mod cpu;
 pub mod loss;
 pub mod net;
 pub mod parity;

@@ -4,6 +4,7 @@
 //! 10·graspness, orange objectness, red angle + depth + score, purple 10·width; vertical grey
 //! lines mark epochs.
 
+use crate::eval::report::Canvas;
 use anyhow::Result;
 use std::path::Path;
 
@@ -20,12 +21,8 @@ pub const COLOURS: [[u8; 3]; 6] = [
 pub fn draw(path: &Path, series: &[Vec<f32>], epoch_steps: &[usize]) -> Result<()> {
     let (w, h) = (900usize, 420usize);
     let (l, r, t, b) = (40usize, 10usize, 10usize, 30usize);
-    let mut img = vec![255u8; w * h * 3];
-    let put = |img: &mut Vec<u8>, x: usize, y: usize, c: [u8; 3]| {
-        if x < w && y < h {
-            img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
-        }
-    };
+    let mut img = Canvas::filled(w, h, [255; 3]);
+    let put = |img: &mut Canvas, x: usize, y: usize, c: [u8; 3]| img.put(x as i64, y as i64, c);
     let smooth = |v: &[f32]| -> Vec<f32> {
         let k = 25;
         let mut out = Vec::with_capacity(v.len());
@@ -90,48 +87,17 @@ pub fn draw(path: &Path, series: &[Vec<f32>], epoch_steps: &[usize]) -> Result<(
     }
     for (k, c) in curves.iter().enumerate() {
         let col = COLOURS[k % COLOURS.len()];
-        let mut prev: Option<(usize, usize)> = None;
+        let mut prev: Option<(f32, f32)> = None;
         for (i, &v) in c.iter().enumerate() {
             if !v.is_finite() {
                 continue;
             }
-            let p = (xmap(i), ymap(v));
+            let p = (xmap(i) as f32, ymap(v) as f32);
             if let Some(q) = prev {
-                line(&mut img, w, q, p, col);
+                img.line(q, p, col);
             }
             prev = Some(p);
         }
     }
-    let file = std::fs::File::create(path)?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&img)?;
-    Ok(())
-}
-
-fn line(img: &mut [u8], w: usize, a: (usize, usize), b: (usize, usize), c: [u8; 3]) {
-    let (mut x0, mut y0) = (a.0 as i64, a.1 as i64);
-    let (x1, y1) = (b.0 as i64, b.1 as i64);
-    let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-    let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-    let mut err = dx + dy;
-    loop {
-        let i = (y0 as usize * w + x0 as usize) * 3;
-        if i + 3 <= img.len() {
-            img[i..i + 3].copy_from_slice(&c);
-        }
-        if x0 == x1 && y0 == y1 {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x0 += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y0 += sy;
-        }
-    }
+    img.write_png(path)
 }

@@ -19,7 +19,8 @@
 //! [`sparse_conv_reference`] is the same convolution through candle's own ops (index_select,
 //! matmul, index_add): slow, used to test this one.
 
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor};
+use super::cpu::{f32_slice, storage_f32};
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use econgrasp_runtime::kernel_map::KernelMap;
 use econgrasp_runtime::kernels::PackedMatrix;
 use rayon::prelude::*;
@@ -148,25 +149,6 @@ struct SparseConvOp {
     map: Arc<ConvMap>,
 }
 
-/// The contiguous f32 data of a CPU storage.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("sparse_conv: {what} must be f32");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        bail!("sparse_conv: {what} must be contiguous");
-    };
-    Ok(&v[a..b])
-}
-
-/// The contiguous f32 data of a CPU tensor's storage guard.
-fn storage_f32<'a>(s: &'a Storage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    match s {
-        Storage::Cpu(c) => f32_slice(c, l, what),
-        _ => bail!("sparse_conv: {what} must be on the CPU"),
-    }
-}
-
 /// Shapes `(n_in, cin, cout)` of the operands, checked against the map.
 fn dims(map: &ConvMap, xs: &Shape, ws: &Shape) -> candle_core::Result<(usize, usize, usize)> {
     let (n_in, cin) = xs.dims2()?;
@@ -267,8 +249,8 @@ impl CustomOp2 for SparseConvOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let map = &*self.map;
         let (_, cin, cout) = dims(map, l1.shape(), l2.shape())?;
-        let x = f32_slice(s1, l1, "x")?;
-        let w = f32_slice(s2, l2, "w")?;
+        let x = f32_slice(s1, l1, "sparse_conv: x")?;
+        let w = f32_slice(s2, l2, "sparse_conv: w")?;
         let mut y = vec![0f32; map.n_out * cout];
         if cin > 0 && cout > 0 {
             for (k, (inp, out)) in map.pairs.iter().enumerate() {
@@ -304,9 +286,9 @@ impl CustomOp2 for SparseConvOp {
         let (xs, xl) = xt.storage_and_layout();
         let (ws, wl) = wt.storage_and_layout();
         let (dys, dyl) = dyt.storage_and_layout();
-        let x = storage_f32(&xs, xl, "x")?;
-        let w = storage_f32(&ws, wl, "w")?;
-        let dy = storage_f32(&dys, dyl, "grad")?;
+        let x = storage_f32(&xs, xl, "sparse_conv: x")?;
+        let w = storage_f32(&ws, wl, "sparse_conv: w")?;
+        let dy = storage_f32(&dys, dyl, "sparse_conv: grad")?;
         let dev = arg1.device();
 
         let dx = if arg1.track_op() {
