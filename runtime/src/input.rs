@@ -13,11 +13,10 @@ use crate::kernels::pool::SharedMut;
 /// Why an input file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
-    #[error("cannot read {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    /// The cause is in the message and not also a `source()`, so error chains (`{:#}`) name it
+    /// once.
+    #[error("cannot read {path}: {cause}")]
+    Io { path: String, cause: std::io::Error },
     #[error("{path}: {reason}")]
     Malformed { path: String, reason: String },
     #[error("{0}")]
@@ -32,9 +31,9 @@ fn malformed(path: &Path, reason: impl Into<String>) -> InputError {
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, InputError> {
-    std::fs::read(path).map_err(|source| InputError::Io {
+    std::fs::read(path).map_err(|cause| InputError::Io {
         path: path.display().to_string(),
-        source,
+        cause,
     })
 }
 
@@ -1661,6 +1660,15 @@ fn ply_binary(
 
 #[cfg(test)]
 mod tests {
+    /// A missing file's error chain (as the binaries print it, `{:#}`) names the cause once.
+    #[test]
+    fn missing_file_error_names_its_cause_once() {
+        let e = read_points(std::path::Path::new("/nonexistent/x.ply"), None).unwrap_err();
+        let chain = format!("{:#}", anyhow::Error::new(e));
+        assert_eq!(chain.matches("No such file").count(), 1, "{chain}");
+        assert!(chain.contains("/nonexistent/x.ply"), "{chain}");
+    }
+
     use super::*;
 
     fn npy(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
