@@ -27,9 +27,7 @@ pub struct Args {
 }
 
 fn f32s(t: &candle_core::Tensor) -> Vec<f32> {
-    t.flatten_all()
-        .and_then(|t| t.to_vec1::<f32>())
-        .expect("f32 parameter")
+    checkpoint::f32s(t).expect("parameters are f32")
 }
 
 /// The file weights of one layer: BN folded, or the layer's own bias.

@@ -529,7 +529,7 @@ fn build_scene(
     noise: &NoiseModel,
     opt: &Options,
 ) -> Result<SceneResult> {
-    let dir = out.join("scenes").join(format!("scene_{id:04}"));
+    let dir = crate::data::scene_dir(out, id);
     std::fs::create_dir_all(dir.join("frames"))?;
     let placed: Vec<Placed> = scene
         .objects

@@ -1448,11 +1448,11 @@ mod eval_synth {
     use std::path::{Path, PathBuf};
     use std::process::Command;
 
-    fn exe() -> &'static str {
+    pub(super) fn exe() -> &'static str {
         env!("CARGO_BIN_EXE_exporter")
     }
 
-    fn temp(tag: &str) -> PathBuf {
+    pub(super) fn temp(tag: &str) -> PathBuf {
         let d =
             std::env::temp_dir().join(format!("econgrasp-evalsynth-{tag}-{}", std::process::id()));
         std::fs::remove_dir_all(&d).ok();
@@ -1460,7 +1460,8 @@ mod eval_synth {
         d
     }
 
-    fn synth(out: &Path, extra: &[&str]) {
+    /// One procedural scene, 2 views, 160×90 pixels, labels at 3 cm spacing.
+    pub(super) fn synth(out: &Path, extra: &[&str]) {
         let o = Command::new(exe())
             .args([
                 "synth",
@@ -1579,6 +1580,7 @@ mod eval_synth {
 /// stopped and resumed run ends where an uninterrupted one ends, and the exported files load in
 /// the runtime and detect.
 mod train_synth {
+    use super::eval_synth::{exe, synth, temp};
     use econgrasp_exporter::dataset::TensorFile;
     use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
     use econgrasp_runtime::model_format::Model;
@@ -1586,37 +1588,12 @@ mod train_synth {
     use std::process::{Command, Output};
     use std::sync::OnceLock;
 
-    fn exe() -> &'static str {
-        env!("CARGO_BIN_EXE_exporter")
-    }
-
-    fn temp(tag: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("econgrasp-train-{tag}-{}", std::process::id()));
-        std::fs::remove_dir_all(&d).ok();
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    }
-
-    /// Two frames of one procedural scene, 160×90 pixels, labels at 3 cm spacing.
+    /// Two frames of one procedural scene (built once for the module's tests).
     fn data() -> &'static Path {
         static D: OnceLock<PathBuf> = OnceLock::new();
         D.get_or_init(|| {
-            let d = temp("data");
-            let o = Command::new(exe())
-                .args([
-                    "synth",
-                    "--scenes",
-                    "1",
-                    "--views",
-                    "2",
-                    "--spacing",
-                    "0.03",
-                ])
-                .args(["--downscale", "4", "--procedural", "3", "--quiet", "--out"])
-                .arg(&d)
-                .output()
-                .unwrap();
-            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let d = temp("train-data");
+            synth(&d, &["--procedural", "3"]);
             d
         })
     }
@@ -1664,7 +1641,7 @@ mod train_synth {
 
     #[test]
     fn a_few_steps_lower_the_loss() {
-        let r = temp("loss");
+        let r = temp("train-loss");
         train(&r, &["--epochs", "14"]);
         let l = losses(&r);
         assert_eq!(l.len(), 14, "one step per epoch of 2 frames");
@@ -1676,7 +1653,7 @@ mod train_synth {
 
     #[test]
     fn resumed_run_ends_where_an_uninterrupted_one_ends() {
-        let (a, b) = (temp("resume-a"), temp("resume-b"));
+        let (a, b) = (temp("train-resume-a"), temp("train-resume-b"));
         train(&a, &["--epochs", "5", "--max-steps", "2"]);
         assert_eq!(losses(&a).len(), 2);
         train(&a, &["--epochs", "5", "--resume"]);
@@ -1710,7 +1687,7 @@ mod train_synth {
 
     #[test]
     fn exported_models_load_and_detect() {
-        let r = temp("export");
+        let r = temp("train-export");
         train(&r, &["--epochs", "2"]);
         let ck = r.join("last.ckpt.safetensors");
         for (name, int8) in [("m.f32.safetensors", false), ("m.int8.safetensors", true)] {

@@ -252,7 +252,7 @@ pub fn load(dir: &Path, split: Split, camera: Camera, opt: &LoadOptions) -> Resu
                 break;
             }
             let id = id.as_u64().context("dataset.json: scene id")? as u32;
-            let sd = dir.join("scenes").join(format!("scene_{id:04}"));
+            let sd = crate::data::scene_dir(dir, id);
             let mut scene = load_scene(&sd, id, &name, &records, &mut resolver, opt)
                 .with_context(|| format!("scene {}", sd.display()))?;
             scene.frames.truncate(frames_left);

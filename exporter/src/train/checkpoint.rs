@@ -32,7 +32,8 @@ pub struct Meta {
     pub train_seconds: f64,
 }
 
-fn f32s(t: &Tensor) -> Result<Vec<f32>> {
+/// A tensor's values, flattened.
+pub fn f32s(t: &Tensor) -> Result<Vec<f32>> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
 }
 
