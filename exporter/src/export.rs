@@ -92,6 +92,7 @@ pub fn run(a: Args) -> Result<()> {
         "frames": meta.frames,
         "data": meta.data,
         "train_seconds": meta.train_seconds,
+        "init": meta.init,
     });
     let rep = write_net(&a.out, &net, &meta.preset, quant, training, "export")?;
     if a.json {

@@ -67,6 +67,17 @@ pub fn build_all(golden_json: &str) -> HashMap<String, (Vec<usize>, Vec<f32>)> {
         .collect()
 }
 
+/// Every tensor of a fixture's metadata as a state dict, under `prefix` + its name (the
+/// backbone fixture names its tensors relative to the `backbone` module).
+pub fn state_dict(golden_json: &str, prefix: &str) -> crate::model_format::state_dict::StateDict {
+    let mut sd = crate::model_format::state_dict::StateDict::default();
+    for (name, (shape, v)) in build_all(golden_json) {
+        sd.insert(&format!("{prefix}{name}"), shape, v)
+            .expect("golden tensors are finite");
+    }
+    sd
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

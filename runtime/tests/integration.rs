@@ -4,9 +4,7 @@
 /// (`shared/fixtures/me_tdunet_golden.safetensors`, weights from the fixture's formula).
 mod backbone_golden {
     use econgrasp_runtime::backbone::{Backbone, BackboneWorkspace, STAGES};
-    use econgrasp_runtime::kernels::Weights;
-    use econgrasp_runtime::model_format::{ArchConfig, FormatError, LayerSpec, WeightSource};
-    use econgrasp_runtime::nn::fold_batch_norm;
+    use econgrasp_runtime::model_format::ArchConfig;
     use std::collections::HashMap;
     use std::path::PathBuf;
 
@@ -23,55 +21,6 @@ mod backbone_golden {
                 println!("skipped: {} not found", path.display());
                 None
             }
-        }
-    }
-
-    /// The fixture's ME tensors, BN folded, served under our layer names.
-    struct Golden(HashMap<String, (Vec<usize>, Vec<f32>)>);
-
-    impl WeightSource for Golden {
-        fn layer(&mut self, spec: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
-            let name = spec.name.strip_prefix("backbone.").expect("backbone layer");
-            // ME's names of the kernel and of the BatchNorm after it.
-            let (kernel, bn) = if let Some(b) = name.strip_suffix(".downsample") {
-                (
-                    format!("{b}.downsample.0.kernel"),
-                    format!("{b}.downsample.1.bn"),
-                )
-            } else if let Some(b) = name.strip_suffix(".conv1") {
-                (format!("{name}.kernel"), format!("{b}.norm1.bn"))
-            } else if let Some(b) = name.strip_suffix(".conv2") {
-                (format!("{name}.kernel"), format!("{b}.norm2.bn"))
-            } else if let Some(rest) = name.strip_prefix("convtr") {
-                (format!("{name}.kernel"), format!("bntr{}.bn", &rest[..1]))
-            } else if let Some(rest) = name.strip_prefix("conv") {
-                (format!("{name}.kernel"), format!("bn{}.bn", &rest[..1]))
-            } else {
-                (format!("{name}.kernel"), String::new())
-            };
-            let get = |n: &str| {
-                self.0.get(n).cloned().ok_or_else(|| FormatError::Tensor {
-                    name: n.into(),
-                    reason: "missing from the fixture".into(),
-                })
-            };
-            let (shape, mut w) = get(&kernel)?;
-            assert_eq!(shape, spec.weight_shape(), "{kernel}");
-            let b = if spec.bn {
-                let p = |s: &str| get(&format!("{bn}.{s}")).map(|t| t.1);
-                fold_batch_norm(
-                    &mut w,
-                    None,
-                    &p("weight")?,
-                    &p("bias")?,
-                    &p("running_mean")?,
-                    &p("running_var")?,
-                    1e-5,
-                )
-            } else {
-                get(&format!("{name}.bias"))?.1
-            };
-            Ok((Weights::F32(w), b))
         }
     }
 
@@ -98,7 +47,7 @@ mod backbone_golden {
     fn setup(bytes: &[u8]) -> (Backbone, BackboneWorkspace, Vec<[i32; 3]>) {
         let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
         let golden = &meta.metadata().as_ref().unwrap()["golden"];
-        let mut src = Golden(econgrasp_runtime::golden::build_all(golden));
+        let mut src = econgrasp_runtime::golden::state_dict(golden, "backbone.");
         let cfg = ArchConfig::paper();
         let backbone = Backbone::new(&cfg, &mut src).unwrap();
         let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
@@ -185,7 +134,7 @@ mod backbone_golden {
         let (f32_net, mut wf, input) = setup(&bytes);
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let golden = &meta.metadata().as_ref().unwrap()["golden"];
-        let mut src = Quantized(Golden(econgrasp_runtime::golden::build_all(golden)));
+        let mut src = Quantized(econgrasp_runtime::golden::state_dict(golden, "backbone."));
         let cfg = ArchConfig::paper();
         let i8_net = Backbone::new(&cfg, &mut src).unwrap();
         let mut wq = BackboneWorkspace::new(&cfg, input.len());
@@ -319,15 +268,12 @@ mod model_format_cli {
 mod heads_golden {
     use econgrasp_runtime::decode::decode;
     use econgrasp_runtime::fps::{Fps, Seeds};
+    use econgrasp_runtime::golden;
     use econgrasp_runtime::grasp::Grasp;
     use econgrasp_runtime::heads::{Heads, HeadsWorkspace, STAGES};
-    use econgrasp_runtime::kernels::Weights;
-    use econgrasp_runtime::model_format::{
-        ArchConfig, FormatError, LayerKind, LayerSpec, WeightSource,
-    };
-    use econgrasp_runtime::{golden, nn};
+    use econgrasp_runtime::model_format::state_dict::StateDict;
+    use econgrasp_runtime::model_format::ArchConfig;
     use safetensors::SafeTensors;
-    use std::collections::HashMap;
     use std::path::PathBuf;
     use std::time::Duration;
 
@@ -362,62 +308,18 @@ mod heads_golden {
             .collect()
     }
 
-    /// The fixture's PyTorch tensors as the runtime's layers: `[out, in, 1(, 1)]` transposed to
-    /// `[in, out]`, BatchNorm folded (eps 1e-5).
-    struct GoldenWeights(HashMap<String, (Vec<usize>, Vec<f32>)>);
-
-    impl GoldenWeights {
-        fn get(&self, name: &str) -> Result<&[f32], FormatError> {
-            self.0
-                .get(name)
-                .map(|(_, v)| v.as_slice())
-                .ok_or_else(|| FormatError::Tensor {
-                    name: name.into(),
-                    reason: "not in the golden listing".into(),
-                })
-        }
-        fn transposed(&self, name: &str, cin: usize, cout: usize) -> Result<Vec<f32>, FormatError> {
-            let w = self.get(name)?;
-            assert_eq!(w.len(), cin * cout, "{name}");
-            Ok((0..cin * cout)
-                .map(|j| w[(j % cout) * cin + j / cout])
-                .collect())
-        }
-    }
-
-    impl WeightSource for GoldenWeights {
-        fn layer(&mut self, s: &LayerSpec) -> Result<(Weights, Vec<f32>), FormatError> {
-            let n = &s.name;
-            if n == "graspable.conv_graspable" {
-                // Not part of the fixture (it starts at the seeds); any weights do.
-                let u = golden::uniform(1 << 20, s.cin * s.cout + s.cout);
-                let w = u[..s.cin * s.cout]
-                    .iter()
-                    .map(|&v| (0.05 * v) as f32)
-                    .collect();
-                return Ok((Weights::F32(w), vec![0.0; s.cout]));
-            }
-            if s.kind == LayerKind::LayerNorm {
-                let g = self.get(&format!("{n}.weight"))?.to_vec();
-                return Ok((Weights::F32(g), self.get(&format!("{n}.bias"))?.to_vec()));
-            }
-            if s.bn {
-                let mut w = self.transposed(&format!("{n}.conv.weight"), s.cin, s.cout)?;
-                let bn = |k: &str| self.get(&format!("{n}.bn.bn.{k}"));
-                let b = nn::fold_batch_norm(
-                    &mut w,
-                    None,
-                    bn("weight")?,
-                    bn("bias")?,
-                    bn("running_mean")?,
-                    bn("running_var")?,
-                    1e-5,
-                );
-                return Ok((Weights::F32(w), b));
-            }
-            let w = self.transposed(&format!("{n}.weight"), s.cin, s.cout)?;
-            Ok((Weights::F32(w), self.get(&format!("{n}.bias"))?.to_vec()))
-        }
+    /// The fixture's tensors by their PyTorch names, plus a graspable layer: not part of the
+    /// fixture (it starts at the seeds), so any weights do.
+    fn weights(golden_json: &str, cfg: &ArchConfig) -> StateDict {
+        let mut sd = golden::state_dict(golden_json, "");
+        let (cin, cout) = (cfg.feat_dim, 3);
+        let u = golden::uniform(1 << 20, cin * cout);
+        let w = u.iter().map(|&v| (0.05 * v) as f32).collect();
+        sd.insert("graspable.conv_graspable.weight", vec![cout, cin, 1], w)
+            .unwrap();
+        sd.insert("graspable.conv_graspable.bias", vec![cout], vec![0.0; cout])
+            .unwrap();
+        sd
     }
 
     /// Max |ours − theirs| over a tensor; asserts it is within 1e-4 of the tensor's largest |value|.
@@ -474,7 +376,7 @@ mod heads_golden {
         let golden_json = &meta.metadata().as_ref().unwrap()["golden"];
         let st = SafeTensors::deserialize(&bytes).unwrap();
         let cfg = ArchConfig::paper();
-        let heads = Heads::new(&cfg, &mut GoldenWeights(golden::build_all(golden_json))).unwrap();
+        let heads = Heads::new(&cfg, &mut weights(golden_json, &cfg)).unwrap();
         let (m, f, ns, d) = (
             cfg.num_seeds,
             cfg.feat_dim,
@@ -639,12 +541,8 @@ mod heads_golden {
         let golden_json = &meta.metadata().as_ref().unwrap()["golden"];
         let st = SafeTensors::deserialize(&bytes).unwrap();
         let cfg = ArchConfig::paper();
-        let hf = Heads::new(&cfg, &mut GoldenWeights(golden::build_all(golden_json))).unwrap();
-        let hq = Heads::new(
-            &cfg,
-            &mut Quantized(GoldenWeights(golden::build_all(golden_json))),
-        )
-        .unwrap();
+        let hf = Heads::new(&cfg, &mut weights(golden_json, &cfg)).unwrap();
+        let hq = Heads::new(&cfg, &mut Quantized(weights(golden_json, &cfg))).unwrap();
         let (m, f) = (cfg.num_seeds, cfg.feat_dim);
         let xyz: Vec<[f32; 3]> = f32s(&st, "seed_xyz")
             .chunks_exact(3)

@@ -30,6 +30,19 @@ pub struct Meta {
     pub data: String,
     /// Wall time spent training so far, seconds (over every resumed part).
     pub train_seconds: f64,
+    /// The checkpoint this run started from (`exporter train --init`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitFrom>,
+}
+
+/// Where a fine-tuning run's starting weights came from.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct InitFrom {
+    pub checkpoint: String,
+    /// Steps, data and wall time of the run that wrote it.
+    pub steps: u64,
+    pub data: String,
+    pub train_seconds: f64,
 }
 
 /// A tensor's values, flattened.

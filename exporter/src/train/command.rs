@@ -43,6 +43,10 @@ pub struct Args {
     /// Continue from the run folder's last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Start from this checkpoint's weights and BatchNorm statistics (fine-tuning, e.g. on your
+    /// own objects): the optimizer, the schedule and the step count start afresh.
+    #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
     /// Seed of the initialisation and of every random draw.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -169,7 +173,26 @@ pub fn run(a: Args) -> Result<RunSummary> {
         if a.resume {
             eprintln!("no checkpoint in {}: starting afresh", a.out.display());
         }
-        let net = Net::new(&cfg, a.seed)?;
+        let (net, init) = match &a.init {
+            Some(path) => {
+                let (net, _, from) = checkpoint::load(path, a.lr)?;
+                if from.arch != cfg {
+                    bail!(
+                        "{}: --init checkpoint is of preset `{}`, not `{preset}`",
+                        path.display(),
+                        from.preset
+                    );
+                }
+                let init = checkpoint::InitFrom {
+                    checkpoint: path.display().to_string(),
+                    steps: from.step,
+                    data: from.data,
+                    train_seconds: from.train_seconds,
+                };
+                (net, Some(init))
+            }
+            None => (Net::new(&cfg, a.seed)?, None),
+        };
         let opt = Adam::new(net.trainable(), a.lr)?;
         let meta = Meta {
             preset: preset.into(),
@@ -181,6 +204,7 @@ pub fn run(a: Args) -> Result<RunSummary> {
             frames: frames.len(),
             data: a.data.display().to_string(),
             train_seconds: 0.0,
+            init,
         };
         (net, opt, meta)
     };

@@ -55,6 +55,7 @@
 //! ([`FormatError::Invalid`]): empty, truncated, not safetensors, unknown version, bad config.
 
 pub mod arch;
+pub mod state_dict;
 
 pub use arch::{layers, ArchConfig, LayerKind, LayerSpec};
 
