@@ -6,7 +6,9 @@
 use crate::train::checkpoint;
 use crate::train::net::{Net, BN_EPS};
 use anyhow::{Context, Result};
-use econgrasp_runtime::model_format::{self, LayerKind, LayerSpec, LayerWeights, Quantization};
+use econgrasp_runtime::model_format::{
+    self, ArchConfig, LayerKind, LayerSpec, LayerWeights, ModelHeader, Quantization,
+};
 use econgrasp_runtime::nn::fold_batch_norm;
 use std::path::{Path, PathBuf};
 
@@ -55,6 +57,23 @@ pub fn layer_weights(net: &Net, spec: &LayerSpec) -> LayerWeights {
     }
 }
 
+/// A model file's header, with the exporter's command and where the weights came from.
+pub fn header(
+    preset: &str,
+    cfg: &ArchConfig,
+    quant: Quantization,
+    training: serde_json::Value,
+    created_by: &str,
+) -> ModelHeader {
+    let mut header = model_format::new_header(preset, cfg, quant);
+    header.created_by = Some(format!(
+        "econgrasp-exporter {} {created_by}",
+        env!("CARGO_PKG_VERSION")
+    ));
+    header.training = Some(training);
+    header
+}
+
 /// Writes `net` as a model file.
 pub fn write_net(
     out: &Path,
@@ -64,12 +83,7 @@ pub fn write_net(
     training: serde_json::Value,
     created_by: &str,
 ) -> Result<model_format::WriteReport> {
-    let mut header = model_format::new_header(preset, &net.cfg, quant);
-    header.created_by = Some(format!(
-        "econgrasp-exporter {} {created_by}",
-        env!("CARGO_PKG_VERSION")
-    ));
-    header.training = Some(training);
+    let header = header(preset, &net.cfg, quant, training, created_by);
     let mut f = |s: &LayerSpec| layer_weights(net, s);
     model_format::write_model(out, &header, &mut f)
         .with_context(|| format!("writing {}", out.display()))

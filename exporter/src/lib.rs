@@ -9,6 +9,7 @@ pub mod economy;
 pub mod eval;
 pub mod export;
 pub mod graspnet;
+pub mod import;
 pub mod init;
 pub mod labels;
 pub mod mesh;

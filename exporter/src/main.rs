@@ -1,7 +1,9 @@
 //! `exporter`: data, labels, evaluation and model files for econgrasp.
 
 use clap::{Parser, Subcommand};
-use econgrasp_exporter::{dataset, eval, export, graspnet, init, show, synth, tabletop, train};
+use econgrasp_exporter::{
+    dataset, eval, export, graspnet, import, init, show, synth, tabletop, train,
+};
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +34,8 @@ enum Cmd {
     Train(train::command::Args),
     /// Write a model file from a training checkpoint (BatchNorm folded; f32 or int8).
     Export(export::Args),
+    /// Convert a PyTorch checkpoint of EconomicGrasp (the authors' released weights) to a model file.
+    Import(import::Args),
     /// Detect on a tabletop depth frame and tell which grasps lie on objects (with a picture).
     Tabletop(tabletop::Args),
 }
@@ -47,6 +51,7 @@ fn main() {
         Cmd::Eval(a) => eval::run(a),
         Cmd::Train(a) => train::command::command(a),
         Cmd::Export(a) => export::run(a),
+        Cmd::Import(a) => import::run(a),
         Cmd::Tabletop(a) => tabletop::run(a),
     };
     if let Err(e) = result {

@@ -1732,3 +1732,321 @@ mod train_synth {
         std::fs::remove_dir_all(&r).ok();
     }
 }
+
+/// `exporter import` on a real `torch.save` file in the released checkpoints' layout
+/// (shared/fixtures/eg_checkpoint_golden, README there): the imported model against the
+/// MinkowskiEngine and EconomicGrasp golden fixtures, and every way a checkpoint can be wrong.
+mod import {
+    use econgrasp_exporter::import::{import, layers_from, read_state_dict, Args};
+    use econgrasp_runtime::backbone::{Backbone, BackboneWorkspace, STAGES};
+    use econgrasp_runtime::golden;
+    use econgrasp_runtime::kernels::Weights;
+    use econgrasp_runtime::model_format::state_dict::StateDict;
+    use econgrasp_runtime::model_format::{layer_spec, layers, ArchConfig, Model, WeightSource};
+    use safetensors::SafeTensors;
+    use std::collections::HashMap;
+    use std::path::{Path, PathBuf};
+
+    fn fixtures() -> Option<PathBuf> {
+        let p =
+            PathBuf::from(std::env::var("ECONGRASP_SHARED").unwrap_or_else(|_| {
+                concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").to_string()
+            }));
+        let d = p.join("fixtures");
+        if d.join("eg_checkpoint_golden").exists() {
+            Some(d)
+        } else {
+            println!(
+                "skipped: {} not found",
+                d.join("eg_checkpoint_golden").display()
+            );
+            None
+        }
+    }
+
+    fn checkpoint(f: &Path) -> PathBuf {
+        f.join("eg_checkpoint_golden/economicgrasp_golden.tar")
+    }
+
+    fn out_dir(tag: &str) -> PathBuf {
+        let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("import-{tag}"));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn args(ckpt: PathBuf, out: PathBuf, int8: bool) -> Args {
+        Args {
+            checkpoint: ckpt,
+            out,
+            int8,
+            camera: None,
+            json: false,
+        }
+    }
+
+    fn f32s(st: &SafeTensors, name: &str) -> Vec<f32> {
+        let t = st.tensor(name).unwrap();
+        t.data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
+    }
+
+    fn i32s(st: &SafeTensors, name: &str) -> Vec<i32> {
+        let t = st.tensor(name).unwrap();
+        t.data()
+            .chunks_exact(4)
+            .map(|b| i32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
+    }
+
+    fn coords3(v: &[i32]) -> Vec<[i32; 3]> {
+        v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+    }
+
+    fn golden_json(bytes: &[u8]) -> String {
+        let (_, meta) = SafeTensors::read_metadata(bytes).unwrap();
+        meta.metadata().as_ref().unwrap()["golden"].clone()
+    }
+
+    /// Max |a − b| relative to max |b|.
+    fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
+
+    /// The imported model's backbone on the fixture's voxels: every stage's features at the
+    /// fixture's sample rows (relative max error per stage), and the graspable logits at the
+    /// rows of `graspable.safetensors`.
+    fn stage_errors(f: &Path, model: &Model) -> (Vec<(&'static str, f32)>, f32) {
+        let bytes = std::fs::read(f.join("me_tdunet_golden.safetensors")).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let cfg = ArchConfig::paper();
+        let backbone = Backbone::new(&cfg, &mut &*model).unwrap();
+        let input = coords3(&i32s(&st, "input.coords"));
+        let mut ws = BackboneWorkspace::new(&cfg, input.len());
+        backbone.forward(&mut ws, &input).unwrap();
+        let row_of = |stage: &str| -> (Vec<usize>, usize) {
+            let (coords, feats) = ws.stage(stage).unwrap();
+            let ours: HashMap<[i32; 3], usize> =
+                coords.iter().enumerate().map(|(i, &c)| (c, i)).collect();
+            let me = coords3(&i32s(&st, &format!("{stage}.coords")));
+            (
+                me.iter().map(|c| ours[c]).collect(),
+                feats.len() / coords.len(),
+            )
+        };
+        let mut errs = Vec::new();
+        for stage in STAGES {
+            let (rows, c) = row_of(stage);
+            let feats = ws.stage(stage).unwrap().1;
+            let sample = i32s(&st, &format!("{stage}.sample_index"));
+            let ours: Vec<f32> = sample
+                .iter()
+                .flat_map(|&s| feats[rows[s as usize] * c..(rows[s as usize] + 1) * c].to_vec())
+                .collect();
+            errs.push((
+                stage,
+                rel_err(&ours, &f32s(&st, &format!("{stage}.sample_feats"))),
+            ));
+        }
+        // Graspable logits: final features times the imported 1×1 layer.
+        let g = std::fs::read(f.join("eg_checkpoint_golden/graspable.safetensors")).unwrap();
+        let gs = SafeTensors::deserialize(&g).unwrap();
+        let spec = layer_spec(&cfg, "graspable.conv_graspable");
+        let (w, b) = match (&*model).layer(&spec).unwrap() {
+            (Weights::F32(w), b) => (w, b),
+            (Weights::I8 { q, scale }, b) => {
+                let co = spec.cout;
+                let w = q
+                    .iter()
+                    .enumerate()
+                    .map(|(j, &q)| q as f32 * scale[j % co])
+                    .collect();
+                (w, b)
+            }
+        };
+        let (rows, c) = row_of("final");
+        let feats = ws.stage("final").unwrap().1;
+        let logits: Vec<f32> = i32s(&gs, "sample_index")
+            .iter()
+            .flat_map(|&s| {
+                let x = &feats[rows[s as usize] * c..(rows[s as usize] + 1) * c];
+                (0..spec.cout)
+                    .map(|o| b[o] + (0..c).map(|i| x[i] * w[i * spec.cout + o]).sum::<f32>())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        (errs, rel_err(&logits, &f32s(&gs, "logits")))
+    }
+
+    #[test]
+    fn imported_f32_model_reproduces_the_golden_fixtures() {
+        let Some(f) = fixtures() else { return };
+        let d = out_dir("f32");
+        let out = d.join("eg.f32.safetensors");
+        let rep = import(&args(checkpoint(&f), out.clone(), false)).unwrap();
+        assert_eq!(rep.trainable_parameters, 15_750_238);
+        let model = Model::load(&out).unwrap();
+        assert_eq!(
+            model.config().training.as_ref().unwrap()["kind"],
+            "imported"
+        );
+
+        // The heads' layers are exactly the weights with which the runtime's heads reproduce
+        // EconomicGrasp (runtime tests, `heads_golden`), read through the same mapping.
+        let heads = std::fs::read(f.join("eg_heads_golden.safetensors")).unwrap();
+        let mut want = golden::state_dict(&golden_json(&heads), "");
+        let cfg = ArchConfig::paper();
+        let mut checked = 0;
+        for spec in layers(&cfg) {
+            let n = &spec.name;
+            if n.starts_with("backbone.") || n.starts_with("graspable.") {
+                continue;
+            }
+            let (Weights::F32(a), ab) = (&model).layer(&spec).unwrap() else {
+                panic!()
+            };
+            let (Weights::F32(b), bb) = want.layer(&spec).unwrap() else {
+                panic!()
+            };
+            assert!(rel_err(&a, &b) < 1e-6 && rel_err(&ab, &bb) < 1e-6, "{n}");
+            checked += 1;
+        }
+        assert_eq!(checked, 24);
+
+        // The backbone against MinkowskiEngine at every stage, and the graspable logits.
+        let (errs, logits) = stage_errors(&f, &model);
+        for (stage, e) in &errs {
+            println!("{stage:>8}: relative max error {e:.2e}");
+            assert!(*e <= 1e-4, "{stage}: {e}");
+        }
+        println!("graspable logits: relative max error {logits:.2e}");
+        assert!(logits <= 1e-4, "graspable logits: {logits}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// The int8 import against the fixture (`--nocapture` prints the error per stage).
+    #[test]
+    fn imported_int8_model_error_per_stage() {
+        let Some(f) = fixtures() else { return };
+        let d = out_dir("int8");
+        let out = d.join("eg.int8.safetensors");
+        import(&args(checkpoint(&f), out.clone(), true)).unwrap();
+        let model = Model::load(&out).unwrap();
+        let (errs, logits) = stage_errors(&f, &model);
+        println!("int8 import vs MinkowskiEngine (relative max error):");
+        for (stage, e) in &errs {
+            println!("  {stage:>8}: {e:.2e}");
+            assert!(*e < 0.1, "{stage}: {e}");
+        }
+        println!("  graspable logits: {logits:.2e}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// A complete state dict of the paper's network from the fixtures' formulas.
+    fn formula_state_dict(f: &Path) -> StateDict {
+        let me = std::fs::read(f.join("me_tdunet_golden.safetensors")).unwrap();
+        let eg = std::fs::read(f.join("eg_heads_golden.safetensors")).unwrap();
+        let mut sd = golden::state_dict(&golden_json(&me), "backbone.");
+        for (k, (shape, v)) in golden::build_all(&golden_json(&eg)) {
+            sd.insert(&format!("module.{k}"), shape, v).unwrap();
+        }
+        sd.insert(
+            "graspable.conv_graspable.weight",
+            vec![3, 512, 1],
+            vec![0.01; 1536],
+        )
+        .unwrap();
+        sd.insert("graspable.conv_graspable.bias", vec![3], vec![0.0; 3])
+            .unwrap();
+        sd
+    }
+
+    #[test]
+    fn wrong_state_dicts_are_refused_naming_the_tensor() {
+        let Some(f) = fixtures() else { return };
+        let cfg = ArchConfig::paper();
+        // Complete (half of it under DataParallel's `module.` prefix): accepted.
+        assert!(layers_from(&mut formula_state_dict(&f), &cfg).is_ok());
+        let err = |sd: &mut StateDict| format!("{:#}", layers_from(sd, &cfg).unwrap_err());
+
+        let mut sd = formula_state_dict(&f);
+        sd.remove("view.conv2.bias");
+        let e = err(&mut sd);
+        assert!(
+            e.contains("view.conv2.bias") && e.contains("missing"),
+            "{e}"
+        );
+
+        let mut sd = formula_state_dict(&f);
+        sd.insert("view.conv3.weight", vec![1], vec![0.0]).unwrap();
+        let e = err(&mut sd);
+        assert!(
+            e.contains("view.conv3.weight") && e.contains("no layer"),
+            "{e}"
+        );
+
+        let mut sd = formula_state_dict(&f);
+        let (_, v) = sd.remove("backbone.conv0p1s1.kernel").unwrap();
+        sd.insert("backbone.conv0p1s1.kernel", vec![125, 32, 3], v)
+            .unwrap();
+        let e = err(&mut sd);
+        assert!(
+            e.contains("backbone.conv0p1s1.kernel")
+                && e.contains("[125, 32, 3]")
+                && e.contains("[125, 3, 32]"),
+            "{e}"
+        );
+
+        let mut sd = StateDict::default();
+        let e = sd
+            .insert("view.conv1.bias", vec![2], vec![0.0, f32::INFINITY])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("view.conv1.bias") && e.contains("not finite"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn files_that_are_not_checkpoints_are_refused_and_nothing_is_written() {
+        let Some(f) = fixtures() else { return };
+        let d = out_dir("bad");
+        let good = std::fs::read(checkpoint(&f)).unwrap();
+        let cases: [(&str, Vec<u8>, &str); 4] = [
+            ("empty", Vec::new(), "not a PyTorch checkpoint"),
+            ("text", b"hello".to_vec(), "not a PyTorch checkpoint"),
+            // The legacy format starts with a pickle protocol marker and torch's magic number.
+            (
+                "legacy",
+                [&[0x80u8, 0x02, 0x8a, 0x0a][..], &[0u8; 64][..]].concat(),
+                "torch.save",
+            ),
+            ("truncated", good[..good.len() / 2].to_vec(), ""),
+        ];
+        for (name, bytes, says) in cases {
+            let ckpt = d.join(format!("{name}.tar"));
+            std::fs::write(&ckpt, bytes).unwrap();
+            let out = d.join(format!("{name}.safetensors"));
+            let e = format!("{:#}", import(&args(ckpt, out.clone(), false)).unwrap_err());
+            println!("{name}: {e}");
+            assert!(e.contains(says), "{name}: {e}");
+            assert!(!out.exists(), "{name}: output written");
+            assert!(
+                std::fs::read_dir(&d).unwrap().all(|e| !e
+                    .unwrap()
+                    .path()
+                    .to_string_lossy()
+                    .ends_with(".partial")),
+                "{name}: partial file left"
+            );
+        }
+        // The real checkpoint reads as 224 tensors; the optimizer's are never listed.
+        let sd = read_state_dict(&checkpoint(&f)).unwrap();
+        assert_eq!(sd.len(), 224);
+        std::fs::remove_dir_all(&d).ok();
+    }
+}

@@ -5,6 +5,7 @@
 use super::baseline::{AntipodalBaseline, AntipodalParams};
 use super::report::{self, DepthView, Row};
 use super::{EvalObject, Evaluator, FrameEval, FrameInput, RigidPose, TableRef, NUM_MU};
+use crate::graspnet::Camera;
 use crate::mesh::Mesh;
 use anyhow::{bail, Context, Result};
 use econgrasp_runtime::engine::{stage_clock, Capacities, DetectOptions, Engine};
@@ -22,12 +23,6 @@ pub enum Split {
     Train,
     /// Every `test_*` split the data has (every split when it has none).
     All,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Camera {
-    Kinect,
-    Realsense,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

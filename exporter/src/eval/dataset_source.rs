@@ -17,9 +17,10 @@
 //! view of every kept label point, spec/economicgrasp.md §5.2) in the camera frame: the
 //! reference row from above.
 
-use super::command::{Camera, FrameData, OwnedDepth, OwnedTable, SceneData, Split};
+use super::command::{FrameData, OwnedDepth, OwnedTable, SceneData, Split};
 use super::{EvalObject, RigidPose};
 use crate::dataset::TensorFile;
+use crate::graspnet::Camera;
 use crate::mesh::{Family, Mesh};
 use anyhow::{bail, ensure, Context, Result};
 use econgrasp_runtime::grasp::Grasp;

@@ -64,8 +64,8 @@ pub mod protocol;
 pub mod report;
 
 pub use command::{
-    load_fixture, run, view_cloud, Args, Baseline, Camera, FrameData, OwnedDepth, OwnedTable,
-    SceneData, Split,
+    load_fixture, run, view_cloud, Args, Baseline, FrameData, OwnedDepth, OwnedTable, SceneData,
+    Split,
 };
 
 use crate::mesh::Mesh;

@@ -1077,15 +1077,23 @@ pub fn new_header(preset: &str, arch: &ArchConfig, quantization: Quantization) -
     }
 }
 
-/// Writes a model file (see [`model_bytes`]); used by `exporter init` and the training export.
+/// Writes a model file (see [`model_bytes`]); used by `exporter init`, `export` and `import`.
 pub fn write_model(
     path: &Path,
     header: &ModelHeader,
     layer_weights: &mut dyn FnMut(&LayerSpec) -> LayerWeights,
 ) -> Result<WriteReport, FormatError> {
     let (bytes, report) = model_bytes(header, layer_weights)?;
-    std::fs::write(path, &bytes)
-        .map_err(|e| invalid(format!("cannot write {}: {e}", path.display())))?;
+    // Written beside and renamed: the file appears whole or not at all.
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, &bytes)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            invalid(format!("cannot write {}: {e}", path.display()))
+        })?;
     Ok(report)
 }
 

@@ -148,6 +148,11 @@ impl StateDict {
         self.used.insert(key.to_string());
     }
 
+    /// Takes a tensor out (its key counts as never given).
+    pub fn remove(&mut self, key: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+        self.tensors.remove(key)
+    }
+
     pub fn len(&self) -> usize {
         self.tensors.len()
     }
