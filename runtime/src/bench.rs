@@ -25,6 +25,17 @@ pub struct Summary {
     pub max: f64,
 }
 
+/// Nearest-rank percentile (0..=100) of sorted values: the smallest value with at least p % of
+/// the values at or below it. The one rule of every latency figure (`bench`, the controller).
+/// NaN for no values.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let n = sorted.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    sorted[((p / 100.0 * n as f64).ceil() as usize).clamp(1, n) - 1]
+}
+
 impl Summary {
     /// Nearest-rank percentiles; sorts `samples` in place. Empty input gives zeros.
     pub fn of(samples: &mut [f64]) -> Summary {
@@ -33,7 +44,7 @@ impl Summary {
         }
         samples.sort_unstable_by(|a, b| a.total_cmp(b));
         let n = samples.len();
-        let pct = |p: f64| samples[((p / 100.0 * n as f64).ceil() as usize).clamp(1, n) - 1];
+        let pct = |p: f64| percentile(samples, p);
         Summary {
             p50: pct(50.0),
             p90: pct(90.0),
@@ -644,22 +655,12 @@ pub fn slow_frames(frame_ms: &[f64], p50: f64, vector_ms: &[f64], scalar_ms: &[f
 
 /// `.npy` v1.0 bytes of a C-order little-endian int32 `[n, 3]` array (voxel coordinates).
 pub fn npy_coords_bytes(coords: &[[i32; 3]]) -> Vec<u8> {
-    let mut h = format!(
-        "{{'descr': '<i4', 'fortran_order': False, 'shape': ({}, 3), }}",
-        coords.len()
-    );
-    while (10 + h.len() + 1) % 64 != 0 {
-        h.push(' ');
-    }
-    h.push('\n');
-    let mut v = Vec::with_capacity(10 + h.len() + coords.len() * 12);
-    v.extend_from_slice(b"\x93NUMPY\x01\x00");
-    v.extend_from_slice(&(h.len() as u16).to_le_bytes());
-    v.extend_from_slice(h.as_bytes());
-    for c in coords.iter().flatten() {
-        v.extend_from_slice(&c.to_le_bytes());
-    }
-    v
+    let bytes: Vec<u8> = coords
+        .iter()
+        .flatten()
+        .flat_map(|c| c.to_le_bytes())
+        .collect();
+    crate::output::npy_bytes("<i4", &[coords.len(), 3], &bytes)
 }
 
 #[cfg(test)]

@@ -1671,18 +1671,7 @@ mod tests {
 
     use super::*;
 
-    fn npy(descr: &str, shape: &str, data: &[u8]) -> Vec<u8> {
-        let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-        while (10 + h.len() + 1) % 64 != 0 {
-            h.push(' ');
-        }
-        h.push('\n');
-        let mut v = b"\x93NUMPY\x01\x00".to_vec();
-        v.extend((h.len() as u16).to_le_bytes());
-        v.extend(h.as_bytes());
-        v.extend(data);
-        v
-    }
+    use crate::output::npy_bytes;
 
     #[test]
     fn npy_f32_f64_and_errors() {
@@ -1690,23 +1679,23 @@ mod tests {
             .iter()
             .flat_map(|v| v.to_le_bytes())
             .collect();
-        let a = parse_npy(&npy("<f4", "(2, 3)", &f)).unwrap();
+        let a = parse_npy(&npy_bytes("<f4", &[2, 3], &f)).unwrap();
         assert_eq!(a.shape, vec![2, 3]);
         assert_eq!(a.data, vec![1., 2., 3., 4., 5., 6.]);
         let d: Vec<u8> = [0.5f64, -1.25, 3.0]
             .iter()
             .flat_map(|v| v.to_be_bytes())
             .collect();
-        let a = parse_npy(&npy(">f8", "(1, 3)", &d)).unwrap();
+        let a = parse_npy(&npy_bytes(">f8", &[1, 3], &d)).unwrap();
         assert_eq!(a.data, vec![0.5, -1.25, 3.0]);
-        assert!(parse_npy(&npy("<i4", "(2, 3)", &f))
+        assert!(parse_npy(&npy_bytes("<i4", &[2, 3], &f))
             .unwrap_err()
             .contains("'<i4'"));
-        assert!(parse_npy(&npy("<f4", "(3, 3)", &f))
+        assert!(parse_npy(&npy_bytes("<f4", &[3, 3], &f))
             .unwrap_err()
             .contains("truncated"));
         assert!(parse_npy(b"hello world").unwrap_err().contains("magic"));
-        let mut fortran = npy("<f4", "(2, 3)", &f);
+        let mut fortran = npy_bytes("<f4", &[2, 3], &f);
         let i = fortran.windows(5).position(|w| w == b"False").unwrap();
         fortran[i..i + 5].copy_from_slice(b"True ");
         assert!(parse_npy(&fortran).unwrap_err().contains("Fortran"));
@@ -1721,10 +1710,10 @@ mod tests {
             .iter()
             .flat_map(|v| v.to_le_bytes())
             .collect();
-        std::fs::write(&p, npy("<f4", "(4,)", &f)).unwrap();
+        std::fs::write(&p, npy_bytes("<f4", &[4], &f)).unwrap();
         let e = read_npy_points(&p).unwrap_err().to_string();
         assert!(e.contains("shape [4], want (N, 3)"), "{e}");
-        std::fs::write(&p, npy("<f4", "(0, 3)", &[])).unwrap();
+        std::fs::write(&p, npy_bytes("<f4", &[0, 3], &[])).unwrap();
         assert_eq!(read_npy_points(&p).unwrap(), Vec::<[f32; 3]>::new());
         std::fs::remove_dir_all(&dir).ok();
     }

@@ -7,29 +7,34 @@ use crate::gripper;
 use std::io::Write;
 use std::path::Path;
 
-/// `.npy` v1.0 bytes of a C-order little-endian float32 array of `shape`.
-pub fn npy_f32_bytes(shape: &[usize], data: &[f32]) -> Vec<u8> {
-    assert_eq!(shape.iter().product::<usize>(), data.len());
+/// `.npy` v1.0 bytes of a C-order array of `shape` whose elements are numpy type `descr`
+/// (e.g. `<f4`) and whose little-endian bytes are `data`.
+pub fn npy_bytes(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_s = if dims.len() == 1 {
         format!("({},)", dims[0])
     } else {
         format!("({})", dims.join(", "))
     };
-    let mut h = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_s}, }}");
+    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
     // Magic (6) + version (2) + length (2) + header + '\n' is a multiple of 64.
     while (10 + h.len() + 1) % 64 != 0 {
         h.push(' ');
     }
     h.push('\n');
-    let mut v = Vec::with_capacity(10 + h.len() + data.len() * 4);
+    let mut v = Vec::with_capacity(10 + h.len() + data.len());
     v.extend_from_slice(b"\x93NUMPY\x01\x00");
     v.extend_from_slice(&(h.len() as u16).to_le_bytes());
     v.extend_from_slice(h.as_bytes());
-    for x in data {
-        v.extend_from_slice(&x.to_le_bytes());
-    }
+    v.extend_from_slice(data);
     v
+}
+
+/// `.npy` v1.0 bytes of a C-order little-endian float32 array of `shape`.
+pub fn npy_f32_bytes(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    assert_eq!(shape.iter().product::<usize>(), data.len());
+    let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+    npy_bytes("<f4", shape, &bytes)
 }
 
 /// Writes grasps as an (N, 17) float32 `.npy` (GraspNet row order).

@@ -1569,7 +1569,10 @@ mod ipc {
             let q = |f: fn(&(u64, u64)) -> u64| {
                 let mut v: Vec<f64> = costs.iter().map(|c| f(c) as f64 * 1e-3).collect();
                 v.sort_by(f64::total_cmp);
-                (eipc::percentile(&v, 50.0), eipc::percentile(&v, 99.0))
+                (
+                    econgrasp_runtime::bench::percentile(&v, 50.0),
+                    econgrasp_runtime::bench::percentile(&v, 99.0),
+                )
             };
             eprintln!(
                 "sender: stamp->sent p50/p99 {:.1?} µs, notify {:.1?} µs",
@@ -1691,8 +1694,8 @@ mod ipc {
                     after_wake.sort_by(f64::total_cmp);
                     println!(
                         "listener: wait returned -> sample held p50 {:.1} µs, p99 {:.1} µs",
-                        eipc::percentile(&after_wake, 50.0),
-                        eipc::percentile(&after_wake, 99.0)
+                        econgrasp_runtime::bench::percentile(&after_wake, 50.0),
+                        econgrasp_runtime::bench::percentile(&after_wake, 99.0)
                     );
                 }
                 Probe::Ix2Waiter => {
@@ -1819,7 +1822,7 @@ mod ipc {
             }
             for (i, (lat, cpu, (hits, spins))) in all.iter_mut().enumerate() {
                 lat.sort_by(f64::total_cmp);
-                let q = |p| eipc::percentile(lat, p);
+                let q = |p| econgrasp_runtime::bench::percentile(lat, p);
                 println!(
                     "| {} | {rate} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {hits}/{spins} |",
                     probes[i].0,

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use econgrasp_runtime::grasp::Grasp;
 use econgrasp_runtime::ipc::{self, GraspFrame, Wake};
-use econgrasp_runtime::output;
+use econgrasp_runtime::{bench, output};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
@@ -262,8 +262,8 @@ fn run(a: Args) -> Result<()> {
         e2e_ms.sort_by(f64::total_cmp);
         let stats = serde_json::json!({
             "frames": received, "missed": missed,
-            "ipc_us": {"p50": ipc::percentile(&ipc_us, 50.0), "p99": ipc::percentile(&ipc_us, 99.0), "max": ipc_us.last()},
-            "end_to_end_ms": {"p50": ipc::percentile(&e2e_ms, 50.0), "p99": ipc::percentile(&e2e_ms, 99.0), "max": e2e_ms.last()},
+            "ipc_us": {"p50": bench::percentile(&ipc_us, 50.0), "p99": bench::percentile(&ipc_us, 99.0), "max": ipc_us.last()},
+            "end_to_end_ms": {"p50": bench::percentile(&e2e_ms, 50.0), "p99": bench::percentile(&e2e_ms, 99.0), "max": e2e_ms.last()},
             "spin": {"spin_us": a.wake.spin_us, "spins": waiter.spins, "hits": waiter.hits,
                      "spun_ms": waiter.spun.as_secs_f64() * 1e3,
                      "period_us": waiter.estimates_us().0, "jitter_us": waiter.estimates_us().1},

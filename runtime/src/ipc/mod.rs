@@ -550,15 +550,6 @@ impl CpuWakeLatency {
     }
 }
 
-/// Percentile (0..=100) of sorted values.
-pub fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -637,12 +628,5 @@ mod tests {
                 let _ = std::fs::remove_file(e.path());
             }
         }
-    }
-
-    #[test]
-    fn percentiles() {
-        let v: Vec<f64> = (0..=100).map(|i| i as f64).collect();
-        assert_eq!(percentile(&v, 50.0), 50.0);
-        assert_eq!(percentile(&v, 99.0), 99.0);
     }
 }
