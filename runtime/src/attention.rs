@@ -1,10 +1,11 @@
 //! The heads' single-head self-attention (EconomicGrasp's `AttentionModule`, eval mode), over
 //! each seed's 16 cylinder samples and each seed's 4 part tokens.
 
-use crate::heads::{for_row_ranges, load_checked, load_layer_norm};
 use crate::kernels::pool::SharedMut;
-use crate::kernels::Weights;
-use crate::model_format::{layer_spec, ArchConfig, FormatError, WeightSource};
+use crate::kernels::{for_row_ranges, Weights};
+use crate::model_format::{
+    layer_spec, load_checked, load_layer_norm, ArchConfig, FormatError, WeightSource,
+};
 use crate::nn::{dequantized, fold_product, layer_norm, Dense};
 
 /// Single-head self-attention block (`AttentionModule`, eval mode):

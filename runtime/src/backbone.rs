@@ -15,7 +15,7 @@
 
 use std::time::Duration;
 
-use crate::engine::stage_clock;
+use crate::cpu_time::stage_clock;
 
 use crate::kernel_map::{CoordHierarchy, KernelMap};
 use crate::kernels::{QuantBuf, Weights};

@@ -2,6 +2,26 @@
 //! not distort: the stage clock under `ECONGRASP_BENCH_CLOCK=cpu`, the backbone dump's
 //! per-pass CPU time and the criterion benches.
 
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// The clock of the stage timings: wall time since the first call, or with
+/// `ECONGRASP_BENCH_CLOCK=cpu` the calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`; exact
+/// for single-threaded runs, and unaffected by other processes on a shared machine).
+pub fn stage_clock() -> Duration {
+    static CPU: OnceLock<bool> = OnceLock::new();
+    static ORIGIN: OnceLock<Instant> = OnceLock::new();
+    let cpu = *CPU.get_or_init(|| {
+        std::env::var("ECONGRASP_BENCH_CLOCK").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"))
+    });
+    if cpu {
+        if let Some(t) = thread_ns() {
+            return Duration::from_nanos(t);
+        }
+    }
+    ORIGIN.get_or_init(Instant::now).elapsed()
+}
+
 /// CPU time consumed by the calling thread (`CLOCK_THREAD_CPUTIME_ID`), in nanoseconds; `None`
 /// where the platform has no such clock.
 pub fn thread_ns() -> Option<u64> {

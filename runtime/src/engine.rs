@@ -6,8 +6,7 @@
 //! per frame: a non-finite point is an error, an empty cloud gives no grasps, and a cloud larger
 //! than the capacity is subsampled deterministically instead of growing a buffer.
 
-use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::backbone::{Backbone, BackboneWorkspace};
 use crate::collision::{CollisionDetector, CollisionParams};
@@ -94,22 +93,7 @@ pub const STAGES: [&str; 9] = [
     "nms",
 ];
 
-/// The clock of the stage timings: wall time since the first call, or with
-/// `ECONGRASP_BENCH_CLOCK=cpu` the calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`; exact
-/// for single-threaded runs, and unaffected by other processes on a shared machine).
-pub fn stage_clock() -> Duration {
-    static CPU: OnceLock<bool> = OnceLock::new();
-    static ORIGIN: OnceLock<Instant> = OnceLock::new();
-    let cpu = *CPU.get_or_init(|| {
-        std::env::var("ECONGRASP_BENCH_CLOCK").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"))
-    });
-    if cpu {
-        if let Some(t) = crate::cpu_time::thread_ns() {
-            return Duration::from_nanos(t);
-        }
-    }
-    ORIGIN.get_or_init(Instant::now).elapsed()
-}
+pub use crate::cpu_time::stage_clock;
 
 /// Frame statistics of the last `detect`.
 #[derive(Debug, Clone, Copy, Default)]

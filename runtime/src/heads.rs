@@ -25,13 +25,13 @@
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
-use crate::engine::stage_clock;
+use crate::cpu_time::stage_clock;
 
 pub use crate::attention::{Attention, AttnScratch};
 use crate::cylinder::Cylinder;
 use crate::kernels::pool::SharedMut;
-use crate::kernels::Weights;
-use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerKind, WeightSource};
+use crate::kernels::{for_row_ranges, Weights};
+use crate::model_format::{layer_spec, load_checked, ArchConfig, FormatError, WeightSource};
 use crate::nn::Dense;
 use crate::views;
 
@@ -622,23 +622,6 @@ fn group0_body(w: &XyzWeights, local: &[f32], idx: &[u32], fproj: &[f32], hidden
     }
 }
 
-/// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
-/// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
-pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
-    let tasks = (crate::kernels::threads() * 2).min(rows / 16);
-    if tasks < 2 || rows * width < PAR_MIN_VALUES {
-        return f(0, rows);
-    }
-    crate::kernels::with_global_pool(|pool| match pool {
-        Some(pool) => pool.run(tasks, &|t| f(t * rows / tasks, (t + 1) * rows / tasks)),
-        None => f(0, rows),
-    })
-}
-
-/// Values from which [`for_row_ranges`] splits over the pool (a pass over fewer costs less than
-/// waking a busy second core).
-const PAR_MIN_VALUES: usize = 1 << 18;
-
 /// Seeds per task of the parallel cylinder query, and the fewest seeds it splits (the edge
 /// preset's 256 take about 0.1 ms on one core).
 const CYLINDER_TASK_SEEDS: usize = 32;
@@ -839,47 +822,6 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Head
     Ok(())
 }
 
-/// Requests a layer and checks its weight and bias sizes against the spec.
-pub(crate) fn load_checked(
-    src: &mut dyn WeightSource,
-    spec: &crate::model_format::LayerSpec,
-) -> Result<(Weights, Vec<f32>), FormatError> {
-    let (w, b) = src.layer(spec)?;
-    let want = spec.weight_shape().iter().product::<usize>();
-    let bad = |reason: String| FormatError::Tensor {
-        name: spec.name.clone(),
-        reason,
-    };
-    match (&w, spec.kind) {
-        (Weights::F32(v), _) if v.len() != want => {
-            return Err(bad(format!(
-                "weight has {} values, expected {want}",
-                v.len()
-            )))
-        }
-        (Weights::I8 { .. }, LayerKind::LayerNorm) => {
-            return Err(bad("LayerNorm weight must be f32".into()))
-        }
-        (Weights::I8 { q, scale }, _) if q.len() != want || scale.len() != spec.cout => {
-            return Err(bad(format!(
-                "int8 weight has {} values and {} scales, expected {want} and {}",
-                q.len(),
-                scale.len(),
-                spec.cout
-            )))
-        }
-        _ => {}
-    }
-    if b.len() != spec.cout {
-        return Err(bad(format!(
-            "bias has {} values, expected {}",
-            b.len(),
-            spec.cout
-        )));
-    }
-    Ok((w, b))
-}
-
 fn load_dense(
     cfg: &ArchConfig,
     src: &mut dyn WeightSource,
@@ -888,18 +830,6 @@ fn load_dense(
     let spec = layer_spec(cfg, name);
     let (w, b) = load_checked(src, &spec)?;
     Ok(Dense::new(spec.cin, spec.cout, &w, b))
-}
-
-pub(crate) fn load_layer_norm(
-    cfg: &ArchConfig,
-    src: &mut dyn WeightSource,
-    name: &str,
-) -> Result<(Vec<f32>, Vec<f32>), FormatError> {
-    let spec = layer_spec(cfg, name);
-    match load_checked(src, &spec)? {
-        (Weights::F32(g), b) => Ok((g, b)),
-        _ => unreachable!("load_checked refuses int8 LayerNorm weights"),
-    }
 }
 
 /// Splits a row-major `[cin, cout]` matrix into rows `..at` and `at..`.
@@ -963,14 +893,14 @@ fn concat_cols(parts: &[(Weights, usize)], cin: usize) -> Weights {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model_format::LayerSpec;
+    use crate::model_format::{LayerKind, LayerSpec};
 
     #[test]
     fn heads_on_two_threads_equal_one_thread() {
         let cfg = ArchConfig::paper();
         // Every seed makes the view head's, the cylinder query's and attn4's row passes go
         // parallel too; 101 leaves the last chunk partial.
-        assert!(cfg.num_seeds * 4 * cfg.token_dim >= PAR_MIN_VALUES);
+        assert!(cfg.num_seeds * 4 * cfg.token_dim >= crate::kernels::PAR_MIN_VALUES);
         assert!(cfg.num_seeds >= CYLINDER_MIN_SEEDS);
         for m in [101, cfg.num_seeds] {
             two_threads_equal_one(&cfg, m);

@@ -223,6 +223,23 @@ pub fn default_path() -> Path {
     })
 }
 
+/// Calls `f(r0, r1)` on ranges covering rows `0..rows` (`width` values each), over the kernels'
+/// pool when there are enough values to pay for a dispatch; `f` must compute each row alone.
+pub(crate) fn for_row_ranges(rows: usize, width: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let tasks = (threads() * 2).min(rows / 16);
+    if tasks < 2 || rows * width < PAR_MIN_VALUES {
+        return f(0, rows);
+    }
+    with_global_pool(|pool| match pool {
+        Some(pool) => pool.run(tasks, &|t| f(t * rows / tasks, (t + 1) * rows / tasks)),
+        None => f(0, rows),
+    })
+}
+
+/// Values from which [`for_row_ranges`] splits over the pool (a pass over fewer costs less than
+/// waking a busy second core).
+pub(crate) const PAR_MIN_VALUES: usize = 1 << 18;
+
 /// Name of the kernels new matrices use, e.g. `"avx512-amx"`, `"avx512-vnni"`, `"avx2-fma"`,
 /// `"portable"`.
 pub fn active_path() -> &'static str {
