@@ -1056,19 +1056,11 @@ pub fn read_depth_points(path: &Path, p: &DepthParams) -> Result<Vec<[f32; 3]>, 
     }
     let d = read_depth_png(path)?;
     let mask = match &p.mask {
-        Some(m) => {
-            let (w, h, data) = read_mask_png(m)?;
-            if (w, h) != (d.width, d.height) {
-                return Err(malformed(
-                    m,
-                    format!(
-                        "mask is {w}×{h}, the depth image is {}×{}",
-                        d.width, d.height
-                    ),
-                ));
-            }
-            Some(data)
-        }
+        Some(m) => Some((m, WorkspaceMask::read(m)?)),
+        None => None,
+    };
+    let mask = match &mask {
+        Some((m, w)) => Some(w.fit(m, d.width, d.height)?),
         None => None,
     };
     let mut out = vec![[0f32; 3]; d.width * d.height];
@@ -1078,7 +1070,7 @@ pub fn read_depth_points(path: &Path, p: &DepthParams) -> Result<Vec<[f32; 3]>, 
         d.height,
         &p.intrinsics,
         p.depth_scale,
-        mask.as_deref(),
+        mask,
         &mut out,
     );
     out.truncate(n);
@@ -1126,6 +1118,47 @@ pub fn read_depth_png(path: &Path) -> Result<DepthImage, InputError> {
         height: h,
         data,
     })
+}
+
+/// A workspace mask (`--workspace-mask`): one byte per pixel of a depth image of its size,
+/// nonzero = keep. Read once; a depth image of another size cannot use it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkspaceMask {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl WorkspaceMask {
+    /// Reads a mask PNG ([`read_mask_png`]).
+    pub fn read(path: &Path) -> Result<WorkspaceMask, InputError> {
+        let (width, height, data) = read_mask_png(path)?;
+        Ok(WorkspaceMask {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// The mask for a depth image of `width × height`, or `None` when the sizes differ.
+    /// Allocates nothing (for frames that arrive while serving).
+    pub fn for_size(&self, width: usize, height: usize) -> Option<&[u8]> {
+        ((width, height) == (self.width, self.height)).then_some(&self.data[..])
+    }
+
+    /// [`WorkspaceMask::for_size`] for a depth file: a size mismatch is an error naming both
+    /// sizes and the mask's `path`.
+    pub fn fit(&self, path: &Path, width: usize, height: usize) -> Result<&[u8], InputError> {
+        self.for_size(width, height).ok_or_else(|| {
+            malformed(
+                path,
+                format!(
+                    "mask is {}×{}, the depth image is {width}×{height}",
+                    self.width, self.height
+                ),
+            )
+        })
+    }
 }
 
 /// Reads a mask PNG of any type: a pixel is kept when any of its channels (alpha excluded) is

@@ -798,6 +798,7 @@ mod heads_golden {
 /// allocation-free `detect` proven with a counting allocator.
 mod engine {
     use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
+    use econgrasp_runtime::input::{depth_to_points_into, Intrinsics, WorkspaceMask};
     use econgrasp_runtime::model_format::{self, ArchConfig, Model, Quantization};
     use std::alloc::{GlobalAlloc, Layout, System};
     use std::sync::atomic::{AtomicU64, Ordering};
@@ -983,6 +984,45 @@ mod engine {
             }
             let n = allocs() - before;
             println!("{quant:?}: {n} allocations in 100 frames");
+            total += n;
+
+            // `runtime serve --input depth --workspace-mask`'s per-frame path: the mask looked up
+            // for the frame's size, depth to points into the buffer allocated at start, detect.
+            let (w, h) = (64, 48);
+            let depth: Vec<u16> = (0..w * h)
+                .map(|i| {
+                    if (20..44).contains(&(i % w)) && (12..36).contains(&(i / w)) {
+                        550
+                    } else {
+                        600
+                    }
+                })
+                .collect();
+            let mask = WorkspaceMask {
+                width: w,
+                height: h,
+                data: (0..w * h).map(|i| (i % w < 40) as u8).collect(),
+            };
+            let k = Intrinsics {
+                fx: 60.0,
+                fy: 60.0,
+                cx: 31.5,
+                cy: 23.5,
+            };
+            let mut points = vec![[0f32; 3]; w * h];
+            let mut depth_frame = |engine: &mut Engine| {
+                let m = mask.for_size(w, h).expect("the frame's size");
+                let n = depth_to_points_into(&depth, w, h, &k, 1000.0, Some(m), &mut points);
+                assert!(n > 0 && n < w * h, "the mask drops some pixels");
+                engine.detect(&points[..n]).unwrap();
+            };
+            depth_frame(&mut engine);
+            let before = allocs();
+            for _ in 0..20 {
+                depth_frame(&mut engine);
+            }
+            let n = allocs() - before;
+            println!("{quant:?}: {n} allocations in 20 masked depth frames");
             total += n;
         }
         println!("allocation probe: {total} allocations");
@@ -1293,30 +1333,50 @@ mod ipc {
             .unwrap();
     }
 
-    #[test]
-    fn depth_frames_yield_the_grasps_of_runtime_detect() {
-        let mut t = Setup::new("d");
-        let png = t.path("depth.png");
-        write_depth_png(&png);
-        let k = "60,60,31.5,23.5";
+    /// A workspace mask PNG of `w`×`h` keeping the columns left of 40 (8-bit, 255 = keep).
+    fn write_mask_png(path: &str, w: u32, h: u32) {
+        let bytes: Vec<u8> = (0..w * h)
+            .map(|i| if i % w < 40 { 255 } else { 0 })
+            .collect();
+        let f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+        let mut enc = png::Encoder::new(f, w, h);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.write_header()
+            .unwrap()
+            .write_image_data(&bytes)
+            .unwrap();
+    }
+
+    /// Intrinsics of the test depth image.
+    const DEPTH_K: &str = "60,60,31.5,23.5";
+
+    /// `runtime detect --json` on a depth PNG with `extra` flags: its grasps.
+    fn detect_depth(t: &Setup, png: &str, extra: &[&str]) -> serde_json::Value {
         let o = Command::new(env!("CARGO_BIN_EXE_runtime"))
             .args([
                 "detect",
                 "--model",
                 &t.path("m.safetensors"),
                 "--input",
-                &png,
+                png,
             ])
-            .args(["--intrinsics", k, "--all-seeds", "--json"])
+            .args(["--intrinsics", DEPTH_K, "--all-seeds", "--json"])
+            .args(extra)
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let detected = json(&String::from_utf8_lossy(&o.stdout))["grasps"].clone();
-        assert!(!detected.as_array().unwrap().is_empty());
+        json(&String::from_utf8_lossy(&o.stdout))["grasps"].clone()
+    }
 
-        t.serve_with(&["--input", "depth", "--all-seeds"]);
+    /// Publishes `png` as depth frames to `runtime serve --input depth` (with `extra` flags);
+    /// returns the first grasp frame the controller received, and serve's child index.
+    fn serve_depth(t: &mut Setup, png: &str, extra: &[&str]) -> (serde_json::Value, usize) {
+        let mut args = vec!["--input", "depth", "--all-seeds"];
+        args.extend_from_slice(extra);
+        let serve = t.serve_with(&args);
         let c = t.controller(&["--once", "--json", "--give-up", "15"], "controller.log");
-        t.publish_with(&png, "20", "300", &["--as-depth", "--intrinsics", k]);
+        t.publish_with(png, "20", "300", &["--as-depth", "--intrinsics", DEPTH_K]);
         let (code, out) = t.finish(c, Duration::from_secs(18));
         assert_eq!(
             code,
@@ -1326,11 +1386,84 @@ mod ipc {
             t.log("serve.log"),
             t.log("publish.log")
         );
-        let frame = json(&out);
+        (json(&out), serve)
+    }
+
+    #[test]
+    fn depth_frames_yield_the_grasps_of_runtime_detect() {
+        let mut t = Setup::new("d");
+        let png = t.path("depth.png");
+        write_depth_png(&png);
+        let detected = detect_depth(&t, &png, &[]);
+        assert!(!detected.as_array().unwrap().is_empty());
+        let (frame, _) = serve_depth(&mut t, &png, &[]);
         assert_eq!(frame["status"], 0);
         assert_eq!(
             frame["grasps"], detected,
             "grasps over IPC differ from runtime detect"
+        );
+    }
+
+    /// `serve --workspace-mask` crops depth frames as `detect --workspace-mask` crops the file.
+    #[test]
+    fn served_depth_frames_are_cropped_by_the_workspace_mask() {
+        let mut t = Setup::new("wm");
+        let (png, mask) = (t.path("depth.png"), t.path("mask.png"));
+        write_depth_png(&png);
+        write_mask_png(&mask, 64, 48);
+        let flag = ["--workspace-mask", mask.as_str()];
+        let masked = detect_depth(&t, &png, &flag);
+        assert!(!masked.as_array().unwrap().is_empty());
+        assert_ne!(
+            masked,
+            detect_depth(&t, &png, &[]),
+            "the mask had no effect"
+        );
+        let (frame, _) = serve_depth(&mut t, &png, &flag);
+        assert_eq!(frame["status"], 0);
+        assert_eq!(
+            frame["grasps"], masked,
+            "masked grasps over IPC differ from runtime detect's"
+        );
+    }
+
+    /// A depth frame of another size than serve's workspace mask is refused, and serving goes
+    /// on; a mask without `--input depth` is an argument error.
+    #[test]
+    fn depth_frames_of_another_size_than_the_mask_are_refused() {
+        let mut t = Setup::new("wn");
+        let (png, mask) = (t.path("depth.png"), t.path("mask.png"));
+        write_depth_png(&png);
+        write_mask_png(&mask, 32, 24);
+        let o = t
+            .cmd(
+                env!("CARGO_BIN_EXE_runtime"),
+                &[
+                    "serve",
+                    "--model",
+                    &t.path("m.safetensors"),
+                    "--service",
+                    &t.service,
+                    "--workspace-mask",
+                    &mask,
+                ],
+            )
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("--input depth"), "{err}");
+
+        let (frame, serve) = serve_depth(&mut t, &png, &["--workspace-mask", &mask]);
+        assert_eq!(frame["status"], eipc::STATUS_REFUSED);
+        // Every frame is refused (the controller may have connected after the first answer).
+        assert!(frame["rejected"].as_u64() >= Some(1), "{frame}");
+        assert!(frame["grasps"].as_array().unwrap().is_empty());
+        assert!(t.alive(serve), "{}", t.log("serve.log"));
+        let log = t.log("serve.log");
+        assert!(
+            log.contains("size 64x48 differs from the workspace mask's 32x24"),
+            "{log}"
         );
     }
 

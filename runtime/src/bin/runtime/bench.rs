@@ -136,21 +136,11 @@ impl Frame {
             bail!("--depth-scale must be finite and > 0");
         }
         let image = input::read_depth_png(path)?;
-        let mask = match &a.depth.workspace_mask {
-            Some(m) => {
-                let (w, h, data) = input::read_mask_png(m)?;
-                if (w, h) != (image.width, image.height) {
-                    bail!(
-                        "mask {} is {w}×{h}, the depth image {}×{}",
-                        m.display(),
-                        image.width,
-                        image.height
-                    );
-                }
-                Some(data)
-            }
-            None => None,
-        };
+        let mask = a
+            .depth
+            .mask
+            .read_for(image.width, image.height)?
+            .map(|m| m.data);
         let points = vec![[0f32; 3]; image.width * image.height];
         Ok((
             Frame::Depth {

@@ -47,7 +47,7 @@ pub fn read_input(a: &Args) -> Result<Vec<[f32; 3]>> {
         (true, Some(k)) => Some(DepthParams {
             intrinsics: k,
             depth_scale: a.depth.depth_scale,
-            mask: a.depth.workspace_mask.clone(),
+            mask: a.depth.mask.workspace_mask.clone(),
         }),
         (false, _) => None,
     };

@@ -2,8 +2,9 @@
 
 use std::path::PathBuf;
 
+use anyhow::Result;
 use econgrasp_runtime::engine::DetectOptions;
-use econgrasp_runtime::input::Intrinsics;
+use econgrasp_runtime::input::{Intrinsics, WorkspaceMask};
 
 /// How a depth PNG becomes points (`detect`, `bench`).
 #[derive(clap::Args, Debug, Clone)]
@@ -14,9 +15,36 @@ pub struct DepthFlags {
     /// Depth units per metre of a depth PNG.
     #[arg(long, default_value_t = 1000.0)]
     pub depth_scale: f32,
-    /// Workspace mask PNG for a depth PNG (nonzero = keep).
+    #[command(flatten)]
+    pub mask: MaskFlags,
+}
+
+/// Which depth pixels to keep (`detect`, `bench` through [`DepthFlags`], and `serve`).
+#[derive(clap::Args, Debug, Clone)]
+pub struct MaskFlags {
+    /// Workspace mask PNG of the depth image's size (nonzero = keep).
     #[arg(long)]
     pub workspace_mask: Option<PathBuf>,
+}
+
+impl MaskFlags {
+    /// Reads the mask, if one was given (its errors name the file).
+    pub fn read(&self) -> Result<Option<WorkspaceMask>> {
+        Ok(self
+            .workspace_mask
+            .as_deref()
+            .map(WorkspaceMask::read)
+            .transpose()?)
+    }
+
+    /// Reads the mask for a depth image of `width × height`: a mask of another size is an error.
+    pub fn read_for(&self, width: usize, height: usize) -> Result<Option<WorkspaceMask>> {
+        let (Some(mask), Some(path)) = (self.read()?, &self.workspace_mask) else {
+            return Ok(None);
+        };
+        mask.fit(path, width, height)?;
+        Ok(Some(mask))
+    }
 }
 
 /// Seed selection and post-processing (`detect`, `bench`, `serve`).

@@ -3,8 +3,9 @@
 //! One input frame at a time, always the newest (older ones that arrived meanwhile are counted
 //! as skipped). Woken by events; once the camera's period is known, also a spin of at most
 //! `--spin-us` around the next frame's expected arrival (`ipc::Waiter`). Every buffer is
-//! allocated at start-up: the engine's, the depth-to-points buffer, and the shared-memory
-//! samples themselves.
+//! allocated at start-up: the engine's, the depth-to-points buffer, the workspace mask
+//! (`--workspace-mask`, read once; a depth frame of another size is refused) and the
+//! shared-memory samples themselves.
 //!
 //! Our code in the loop allocates nothing per frame: waiting, receiving, validating (a refused
 //! frame is described by [`Refusal`], not a `String`), detecting into the engine's arena and
@@ -19,11 +20,11 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use crate::flags::DetectFlags;
-use anyhow::{Context, Result};
+use crate::flags::{DetectFlags, MaskFlags};
+use anyhow::{bail, Context, Result};
 use econgrasp_runtime::engine::{Capacities, DetectError, Engine};
 use econgrasp_runtime::grasp::GRASP_LEN;
-use econgrasp_runtime::input::{self, Intrinsics};
+use econgrasp_runtime::input::{self, Intrinsics, WorkspaceMask};
 use econgrasp_runtime::ipc::{
     self, DepthFrame, GraspFrame, InputKind, PointCloudFrame, Wake, MAX_FRAME_GRASPS,
 };
@@ -44,6 +45,9 @@ pub struct Args {
     /// Intrinsics fx,fy,cx,cy overriding those carried by depth frames.
     #[arg(long)]
     intrinsics: Option<Intrinsics>,
+    /// With `--input depth`: frames of another size than the mask's are refused.
+    #[command(flatten)]
+    mask: MaskFlags,
     #[command(flatten)]
     detect: DetectFlags,
     #[command(flatten)]
@@ -69,6 +73,21 @@ struct Stats {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let mask = a.mask.read()?;
+    if let Some(m) = &mask {
+        if a.input != InputKind::Depth {
+            bail!("--workspace-mask applies to depth frames: serve them with --input depth");
+        }
+        if m.width > ipc::MAX_DEPTH_WIDTH || m.height > ipc::MAX_DEPTH_HEIGHT {
+            bail!(
+                "the workspace mask is {}x{}, larger than any depth frame ({}x{})",
+                m.width,
+                m.height,
+                ipc::MAX_DEPTH_WIDTH,
+                ipc::MAX_DEPTH_HEIGHT
+            );
+        }
+    }
     let model = Model::load(&a.model).with_context(|| format!("loading {}", a.model.display()))?;
     let mut opts = a.detect.options();
     // A grasp frame holds at most MAX_FRAME_GRASPS.
@@ -164,14 +183,14 @@ pub fn run(a: Args) -> Result<()> {
                 continue;
             };
             let f: &DepthFrame = sample.payload();
-            let verdict = validate_depth(f, a.intrinsics).and_then(|(intr, w, h)| {
+            let verdict = validate_depth(f, a.intrinsics, mask.as_ref()).and_then(|v| {
                 let n = input::depth_to_points_into(
-                    &f.pixels[..w * h],
-                    w,
-                    h,
-                    &intr,
+                    &f.pixels[..v.width * v.height],
+                    v.width,
+                    v.height,
+                    &v.intrinsics,
                     f.depth_scale,
-                    None,
+                    v.mask,
                     &mut depth_points,
                 );
                 engine.detect(&depth_points[..n]).map_err(Refusal::Detect)
@@ -237,11 +256,33 @@ impl SeqStamped for iceoryx2::sample::Sample<iceoryx2::service::ipc::Service, De
 /// Why an input frame was refused; `Display` formats it without allocating.
 #[derive(Debug)]
 enum Refusal {
-    CountOverCapacity { seq: u64, count: u32 },
-    NonFinite { seq: u64, index: usize },
-    DepthSize { seq: u64, width: u32, height: u32 },
-    DepthScale { seq: u64, scale: f32 },
-    Intrinsics { seq: u64, intr: Intrinsics },
+    CountOverCapacity {
+        seq: u64,
+        count: u32,
+    },
+    NonFinite {
+        seq: u64,
+        index: usize,
+    },
+    DepthSize {
+        seq: u64,
+        width: u32,
+        height: u32,
+    },
+    DepthScale {
+        seq: u64,
+        scale: f32,
+    },
+    MaskSize {
+        seq: u64,
+        width: u32,
+        height: u32,
+        mask: (usize, usize),
+    },
+    Intrinsics {
+        seq: u64,
+        intr: Intrinsics,
+    },
     Detect(DetectError),
 }
 
@@ -267,6 +308,15 @@ impl std::fmt::Display for Refusal {
             Refusal::DepthScale { seq, scale } => {
                 write!(f, "depth frame {seq}: depth scale {scale} must be positive")
             }
+            Refusal::MaskSize {
+                seq,
+                width,
+                height,
+                mask: (mw, mh),
+            } => write!(
+                f,
+                "depth frame {seq}: size {width}x{height} differs from the workspace mask's {mw}x{mh}"
+            ),
             Refusal::Intrinsics { seq, intr } => {
                 write!(f, "depth frame {seq}: implausible intrinsics {intr:?}")
             }
@@ -291,11 +341,22 @@ fn validate_cloud(f: &PointCloudFrame) -> Result<&[[f32; 3]], Refusal> {
     Ok(pts)
 }
 
-/// Checks a depth frame's size and intrinsics (or uses the override).
-fn validate_depth(
+/// A depth frame that passed [`validate_depth`].
+struct ValidDepth<'m> {
+    intrinsics: Intrinsics,
+    width: usize,
+    height: usize,
+    /// The workspace mask, of the frame's size.
+    mask: Option<&'m [u8]>,
+}
+
+/// Checks a depth frame's size and intrinsics (or uses the override), and that the workspace
+/// mask (if any) has its size.
+fn validate_depth<'m>(
     f: &DepthFrame,
     over: Option<Intrinsics>,
-) -> Result<(Intrinsics, usize, usize), Refusal> {
+    mask: Option<&'m WorkspaceMask>,
+) -> Result<ValidDepth<'m>, Refusal> {
     let (w, h) = (f.width as usize, f.height as usize);
     if w == 0 || h == 0 || w > ipc::MAX_DEPTH_WIDTH || h > ipc::MAX_DEPTH_HEIGHT {
         return Err(Refusal::DepthSize {
@@ -324,7 +385,21 @@ fn validate_depth(
     {
         return Err(Refusal::Intrinsics { seq: f.seq, intr });
     }
-    Ok((intr, w, h))
+    let mask = match mask {
+        Some(m) => Some(m.for_size(w, h).ok_or(Refusal::MaskSize {
+            seq: f.seq,
+            width: f.width,
+            height: f.height,
+            mask: (m.width, m.height),
+        })?),
+        None => None,
+    };
+    Ok(ValidDepth {
+        intrinsics: intr,
+        width: w,
+        height: h,
+        mask,
+    })
 }
 
 /// Publishes the grasps (or an empty refused frame) in place in shared memory.
