@@ -1467,6 +1467,48 @@ mod ipc {
         );
     }
 
+    /// iceoryx2 creates a service's files for its user alone; a service that others could write
+    /// (here its dynamic config made world-writable, as iceoryx2's `dev_permissions` feature
+    /// creates it) is refused by the ipc module, so `runtime serve` does not start on it
+    /// (README.md, "Who can reach the services").
+    #[test]
+    fn services_that_others_could_write_are_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let mut t = Setup::new("p");
+        let node = eipc::node_with_prefix(&t.prefix).unwrap();
+        let name = eipc::cloud_service(&t.service);
+        let cloud = eipc::open_pubsub::<PointCloudFrame>(&node, &name).unwrap();
+        let files = eipc::access::service_files(node.config(), &cloud).unwrap();
+        let mode = |p: &PathBuf| std::fs::metadata(p).unwrap().permissions().mode() & 0o7777;
+        assert_eq!(files.len(), 2, "{files:?}");
+        assert_eq!(mode(&files[0]), 0o400, "static config {:?}", files[0]);
+        assert_eq!(mode(&files[1]), 0o600, "dynamic config {:?}", files[1]);
+        for dir in eipc::access::folders(node.config()) {
+            assert_eq!(mode(&dir) & 0o022, 0, "{dir:?}");
+        }
+
+        std::fs::set_permissions(&files[1], std::fs::Permissions::from_mode(0o666)).unwrap();
+        let Err(e) = eipc::open_pubsub::<PointCloudFrame>(&node, &name) else {
+            panic!("a world-writable service was opened");
+        };
+        let e = e.to_string();
+        assert!(e.contains("writable by anyone (mode 0666)"), "{e}");
+        // `serve` opens the same service (kept alive by the node above) and refuses to start.
+        let model = t.path("m.safetensors");
+        let c = t.cmd(
+            env!("CARGO_BIN_EXE_runtime"),
+            &["serve", "--model", &model, "--service", &t.service],
+        );
+        let serve = t.spawn(c, "serve.log", Stdio::null());
+        let (code, _) = t.finish(serve, Duration::from_secs(15));
+        let log = t.log("serve.log");
+        assert_eq!(code, Some(2), "{log}");
+        assert!(
+            log.contains("not private to this user") && log.contains(&*files[1].to_string_lossy()),
+            "{log}"
+        );
+    }
+
     #[test]
     fn serve_survives_a_killed_controller() {
         let mut t = Setup::new("b");

@@ -8,6 +8,8 @@
 //!
 //! Every payload is `#[repr(C)]`, fixed size (array plus count) and versioned by its
 //! `#[type_name]`: opening a service with another version fails instead of misreading bytes.
+//! Only processes of the user that created a service can reach it; a service that another user
+//! could have planted or could write is refused when it is opened ([`access`]).
 //!
 //! ## Byte layout of a grasp frame (for C, C++ or Python clients)
 //! Little-endian, no padding, 17,464 bytes:
@@ -38,6 +40,8 @@ use iceoryx2_bb_posix::file_descriptor_set::{
 };
 
 use crate::grasp::GRASP_LEN;
+
+pub mod access;
 
 /// Most points in one cloud frame (1.5 MiB of xyz).
 pub const MAX_CLOUD_POINTS: usize = 131_072;
@@ -159,9 +163,22 @@ pub fn grasp_service(base: &str) -> String {
 }
 
 /// The iceoryx2 configuration: `ECONGRASP_IPC_PREFIX` isolates a set of processes (tests use a
-/// unique prefix each so that parallel runs never meet).
+/// unique prefix each so that parallel runs never meet); `ECONGRASP_IPC_ROOT` moves iceoryx2's
+/// folder (default `/tmp/iceoryx2/`), e.g. into one only the serving user can enter
+/// (README.md, "Who can reach the services"). iceoryx2's own config file is not read.
 pub fn config() -> anyhow::Result<Config> {
-    config_with_prefix(std::env::var("ECONGRASP_IPC_PREFIX").ok().as_deref())
+    let mut config = config_with_prefix(std::env::var("ECONGRASP_IPC_PREFIX").ok().as_deref())?;
+    if let Ok(root) = std::env::var("ECONGRASP_IPC_ROOT") {
+        let dir = if root.ends_with('/') {
+            root
+        } else {
+            format!("{root}/")
+        };
+        let path = Path::new(dir.as_bytes())
+            .map_err(|e| anyhow::anyhow!("bad ECONGRASP_IPC_ROOT {dir:?}: {e:?}"))?;
+        config.global.set_root_path(&path);
+    }
+    Ok(config)
 }
 
 /// The iceoryx2 configuration with an explicit prefix (`None`: iceoryx2's default), for
@@ -198,7 +215,8 @@ pub fn node() -> anyhow::Result<Node<ipc::Service>> {
 
 /// Quality of service shared by every publish-subscribe service here: a small buffer that
 /// overwrites the oldest sample (the consumer always wants the newest frame; a dead or slow
-/// subscriber never blocks a publisher).
+/// subscriber never blocks a publisher). A service that another user could write is refused
+/// ([`access::check`]).
 pub fn open_pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
@@ -208,7 +226,8 @@ pub fn open_pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     let service_name: ServiceName = name
         .try_into()
         .map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
-    node.service_builder(&service_name)
+    let service = node
+        .service_builder(&service_name)
         .publish_subscribe::<T>()
         .max_publishers(4)
         .max_subscribers(8)
@@ -217,10 +236,12 @@ pub fn open_pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
         .enable_safe_overflow(true)
         .max_nodes(16)
         .open_or_create()
-        .map_err(|e| anyhow::anyhow!("opening service {name:?}: {e:?}"))
+        .map_err(|e| anyhow::anyhow!("opening service {name:?}: {e:?}"))?;
+    access::check(node.config(), &service)?;
+    Ok(service)
 }
 
-/// The event service that wakes the subscribers of `name`.
+/// The event service that wakes the subscribers of `name` (checked as [`open_pubsub`]'s).
 pub fn open_event(
     node: &Node<ipc::Service>,
     name: &str,
@@ -228,13 +249,16 @@ pub fn open_event(
     let service_name: ServiceName = name
         .try_into()
         .map_err(|e| anyhow::anyhow!("service name {name:?}: {e:?}"))?;
-    node.service_builder(&service_name)
+    let service = node
+        .service_builder(&service_name)
         .event()
         .max_notifiers(8)
         .max_listeners(8)
         .max_nodes(16)
         .open_or_create()
-        .map_err(|e| anyhow::anyhow!("opening event service {name:?}: {e:?}"))
+        .map_err(|e| anyhow::anyhow!("opening event service {name:?}: {e:?}"))?;
+    access::check(node.config(), &service)?;
+    Ok(service)
 }
 
 /// Returns true when SIGINT or SIGTERM was received (checked without sleeping: iceoryx2's
