@@ -8,6 +8,8 @@ pub mod economic;
 pub mod economy;
 pub mod eval;
 pub mod export;
+#[doc(hidden)]
+pub mod fuzz;
 pub mod graspnet;
 pub mod import;
 pub mod init;

@@ -2050,3 +2050,32 @@ mod import {
         std::fs::remove_dir_all(&d).ok();
     }
 }
+
+/// Every input a fuzz target crashed on (`exporter/fuzz/regressions/<target>/`, kept by
+/// `runtime/fuzz/run.sh`) and the seed corpus, replayed through the targets' bodies: none may
+/// panic.
+mod fuzz_regressions {
+    #[test]
+    fn fuzz_regressions_and_seeds_do_not_panic() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+        let mut replayed = 0;
+        for (target, body) in econgrasp_exporter::fuzz::TARGETS {
+            for dir in ["regressions", "corpus"] {
+                let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
+                    continue;
+                };
+                for e in entries {
+                    let path = e.unwrap().path();
+                    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+                    if dir == "corpus" && !name.starts_with("seed-") {
+                        continue;
+                    }
+                    println!("{target}: {dir}/{name}");
+                    body(&std::fs::read(&path).unwrap());
+                    replayed += 1;
+                }
+            }
+        }
+        assert!(replayed > 0, "no seeds under {}", root.display());
+    }
+}

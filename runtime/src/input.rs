@@ -1077,31 +1077,32 @@ pub fn read_depth_points(path: &Path, p: &DepthParams) -> Result<Vec<[f32; 3]>, 
     Ok(out)
 }
 
-fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), InputError> {
-    let bytes = read_file(path)?;
+fn decode_png(bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>), String> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::IDENTITY);
     let mut reader = dec
         .read_info()
-        .map_err(|e| malformed(path, format!("not a readable PNG: {e}")))?;
+        .map_err(|e| format!("not a readable PNG: {e}"))?;
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let info = reader
         .next_frame(&mut buf)
-        .map_err(|e| malformed(path, format!("corrupt PNG: {e}")))?;
+        .map_err(|e| format!("corrupt PNG: {e}"))?;
     buf.truncate(info.buffer_size());
     Ok((info, buf))
 }
 
 /// Reads a single-channel 16-bit PNG (depth in sensor units).
 pub fn read_depth_png(path: &Path) -> Result<DepthImage, InputError> {
-    let (info, buf) = decode_png(path)?;
+    parse_depth_png(&read_file(path)?).map_err(|r| malformed(path, r))
+}
+
+/// [`read_depth_png`] of a file's bytes.
+pub fn parse_depth_png(bytes: &[u8]) -> Result<DepthImage, String> {
+    let (info, buf) = decode_png(bytes)?;
     if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
-        return Err(malformed(
-            path,
-            format!(
-                "depth PNG must be 16-bit grayscale, this one is {:?} {:?}",
-                info.color_type, info.bit_depth
-            ),
+        return Err(format!(
+            "depth PNG must be 16-bit grayscale, this one is {:?} {:?}",
+            info.color_type, info.bit_depth
         ));
     }
     let (w, h) = (info.width as usize, info.height as usize);
@@ -1111,7 +1112,7 @@ pub fn read_depth_png(path: &Path) -> Result<DepthImage, InputError> {
         .map(|c| u16::from_be_bytes([c[0], c[1]]))
         .collect();
     if data.len() != w * h {
-        return Err(malformed(path, "PNG data shorter than its size"));
+        return Err("PNG data shorter than its size".into());
     }
     Ok(DepthImage {
         width: w,
@@ -1164,17 +1165,19 @@ impl WorkspaceMask {
 /// Reads a mask PNG of any type: a pixel is kept when any of its channels (alpha excluded) is
 /// nonzero. Returns (width, height, one byte per pixel, 0 or 1).
 pub fn read_mask_png(path: &Path) -> Result<(usize, usize, Vec<u8>), InputError> {
-    let (info, buf) = decode_png(path)?;
+    parse_mask_png(&read_file(path)?).map_err(|r| malformed(path, r))
+}
+
+/// [`read_mask_png`] of a file's bytes.
+pub fn parse_mask_png(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+    let (info, buf) = decode_png(bytes)?;
     let (w, h) = (info.width as usize, info.height as usize);
     if info.bit_depth != png::BitDepth::Eight && info.bit_depth != png::BitDepth::Sixteen {
         // Sub-byte depths: the row stride is packed; handle grayscale 1/2/4-bit.
         if info.color_type != png::ColorType::Grayscale {
-            return Err(malformed(
-                path,
-                format!(
-                    "unsupported mask PNG {:?} {:?}",
-                    info.color_type, info.bit_depth
-                ),
+            return Err(format!(
+                "unsupported mask PNG {:?} {:?}",
+                info.color_type, info.bit_depth
             ));
         }
         let bits = info.bit_depth as usize;
@@ -1204,7 +1207,7 @@ pub fn read_mask_png(path: &Path) -> Result<(usize, usize, Vec<u8>), InputError>
     };
     let px = channels * bytes_per_sample;
     if buf.len() < w * h * px {
-        return Err(malformed(path, "PNG data shorter than its size"));
+        return Err("PNG data shorter than its size".into());
     }
     let out = buf
         .chunks_exact(px)

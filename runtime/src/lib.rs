@@ -61,6 +61,8 @@ pub mod decode;
 pub mod engine;
 pub mod fps;
 #[doc(hidden)]
+pub mod fuzz;
+#[doc(hidden)]
 pub mod golden;
 pub mod grasp;
 pub mod gripper;

@@ -1460,6 +1460,80 @@ mod ipc {
         t.children[publisher].kill().unwrap();
     }
 
+    /// SIGKILL of `serve` and of the camera stand-in mid-stream, each restarted: the others
+    /// never block, the restarted process picks up, and the restarted `serve` publishes the same
+    /// grasps for the same frame (stale ports of the dead process are cleaned up by iceoryx2's
+    /// dead-node sweep when the new one opens the service).
+    #[test]
+    fn killed_serve_and_camera_restart_and_give_the_same_grasps() {
+        let mut t = Setup::new("k");
+        let shm = |prefix: &str| -> Vec<String> {
+            std::fs::read_dir("/dev/shm")
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(prefix) && n.ends_with(".data"))
+                .collect()
+        };
+        let serve = t.serve();
+        let served_segments = shm(&t.prefix); // the grasp publisher's, before any other process
+        assert!(!served_segments.is_empty());
+        let camera = t.publish("30", "3000");
+        let once = &["--once", "--json", "--give-up", "10"];
+        let frame = |t: &mut Setup, log: &str| {
+            let c = t.controller(once, log);
+            let (code, out) = t.finish(c, Duration::from_secs(12));
+            assert_eq!(
+                code,
+                Some(0),
+                "{}\nserve: {}",
+                t.log(log),
+                t.log("serve.log")
+            );
+            let j = json(&out);
+            assert_eq!(j["status"], 0, "{out}");
+            j["grasps"].clone()
+        };
+        let before = frame(&mut t, "c1.log");
+        assert!(!before.as_array().unwrap().is_empty());
+
+        t.children[serve].kill().unwrap(); // no cleanup in that process
+        t.children[serve].wait().unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+        assert!(
+            t.alive(camera),
+            "the camera died with serve: {}",
+            t.log("publish.log")
+        );
+        let t0 = Instant::now();
+        let serve = t.serve();
+        let after = frame(&mut t, "c2.log");
+        println!("serve restarted and answered in {:?}", t0.elapsed());
+        assert_eq!(
+            before, after,
+            "a restarted serve gives other grasps for the same frame"
+        );
+        let left = shm(&t.prefix);
+        assert!(
+            served_segments.iter().all(|f| !left.contains(f)),
+            "the killed serve's segments {served_segments:?} were not cleaned up: {left:?}"
+        );
+
+        t.children[camera].kill().unwrap();
+        t.children[camera].wait().unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+        assert!(
+            t.alive(serve),
+            "serve died with the camera: {}",
+            t.log("serve.log")
+        );
+        let t0 = Instant::now();
+        let camera = t.publish("30", "3000");
+        assert_eq!(frame(&mut t, "c3.log"), before);
+        println!("camera restarted, frame answered in {:?}", t0.elapsed());
+        assert!(t.alive(serve) && t.alive(camera));
+    }
+
     #[test]
     fn malformed_frames_are_refused_and_counted() {
         let mut t = Setup::new("c");
@@ -2261,5 +2335,34 @@ mod bench {
         }
         assert!(finite(g, "score_max_abs") >= 0.0 && finite(g, "width_max_abs") >= 0.0);
         assert!(!r["weight_errors"].as_array().unwrap().is_empty());
+    }
+}
+
+/// Every input a fuzz target crashed on (`runtime/fuzz/regressions/<target>/`, kept by
+/// `runtime/fuzz/run.sh`) and the seed corpus, replayed through the targets' bodies: none may
+/// panic.
+mod fuzz_regressions {
+    #[test]
+    fn fuzz_regressions_and_seeds_do_not_panic() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+        let mut replayed = 0;
+        for (target, body) in econgrasp_runtime::fuzz::TARGETS {
+            for dir in ["regressions", "corpus"] {
+                let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
+                    continue;
+                };
+                for e in entries {
+                    let path = e.unwrap().path();
+                    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+                    if dir == "corpus" && !name.starts_with("seed-") {
+                        continue;
+                    }
+                    println!("{target}: {dir}/{name}");
+                    body(&std::fs::read(&path).unwrap());
+                    replayed += 1;
+                }
+            }
+        }
+        assert!(replayed > 0, "no seeds under {}", root.display());
     }
 }

@@ -42,6 +42,7 @@ use iceoryx2_bb_posix::file_descriptor_set::{
 use crate::grasp::GRASP_LEN;
 
 pub mod access;
+pub mod validate;
 
 /// Most points in one cloud frame (1.5 MiB of xyz).
 pub const MAX_CLOUD_POINTS: usize = 131_072;
@@ -210,6 +211,9 @@ pub fn node() -> anyhow::Result<Node<ipc::Service>> {
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("creating iceoryx2 node: {e:?}"))?;
     let _ = termination_requested(&node);
+    // A process killed before (this one's predecessor, say) left its node and ports behind:
+    // free them now, so that a restarted process never meets its dead self's ports.
+    let _ = node.try_cleanup_dead_nodes();
     Ok(node)
 }
 
