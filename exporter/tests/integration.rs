@@ -1685,6 +1685,50 @@ mod train_synth {
         std::fs::remove_dir_all(&b).ok();
     }
 
+    /// `--init`: a fine-tuning run starts from another run's weights (its first loss is that
+    /// run's level, not a fresh initialisation's) and records where they came from, up to the
+    /// exported model file.
+    #[test]
+    fn init_starts_from_a_checkpoint_and_records_it() {
+        let (a, b) = (temp("train-init-a"), temp("train-init-b"));
+        train(&a, &["--epochs", "14"]);
+        let ck = a.join("last.ckpt.safetensors");
+        train(
+            &b,
+            &[
+                "--epochs",
+                "1",
+                "--seed",
+                "3",
+                "--init",
+                ck.to_str().unwrap(),
+            ],
+        );
+        let (la, lb) = (losses(&a), losses(&b));
+        assert!(
+            lb[0] < 0.7 * la[0],
+            "fine-tuning starts at {} vs {}",
+            lb[0],
+            la[0]
+        );
+        let m = b.join("m.safetensors");
+        let ckb = b.join("last.ckpt.safetensors");
+        run(&[
+            "export",
+            "--ckpt",
+            ckb.to_str().unwrap(),
+            "--out",
+            m.to_str().unwrap(),
+        ]);
+        let model = Model::load(&m).unwrap();
+        let t = model.config().training.as_ref().unwrap();
+        assert_eq!(t["steps"], 1);
+        assert_eq!(t["init"]["steps"], 14);
+        assert_eq!(t["init"]["checkpoint"], ck.to_str().unwrap());
+        std::fs::remove_dir_all(&a).ok();
+        std::fs::remove_dir_all(&b).ok();
+    }
+
     #[test]
     fn exported_models_load_and_detect() {
         let r = temp("train-export");
