@@ -2365,4 +2365,45 @@ mod fuzz_regressions {
         }
         assert!(replayed > 0, "no seeds under {}", root.display());
     }
+
+    /// What the fuzzer found (`regressions/png/oom-*`, whose CRCs only a fuzzing build ignores):
+    /// a PNG header asking for 100,000 × 100,000 16-bit pixels is refused before anything is
+    /// allocated (an allocation of 20 GB may succeed where memory is overcommitted, so the
+    /// replay above cannot show it).
+    #[test]
+    fn a_png_claiming_gigapixels_is_refused_before_allocating() {
+        fn crc32(b: &[u8]) -> u32 {
+            let mut c = !0u32;
+            for &x in b {
+                c ^= x as u32;
+                for _ in 0..8 {
+                    c = if c & 1 != 0 {
+                        0xEDB8_8320 ^ (c >> 1)
+                    } else {
+                        c >> 1
+                    };
+                }
+            }
+            !c
+        }
+        let chunk = |t: &[u8], d: &[u8]| {
+            let mut v = (d.len() as u32).to_be_bytes().to_vec();
+            v.extend_from_slice(t);
+            v.extend_from_slice(d);
+            v.extend_from_slice(&crc32(&[t, d].concat()).to_be_bytes());
+            v
+        };
+        let mut ihdr = 100_000u32.to_be_bytes().to_vec();
+        ihdr.extend_from_slice(&100_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[16, 0, 0, 0, 0]); // 16-bit grayscale
+        let png = [
+            &b"\x89PNG\r\n\x1a\n"[..],
+            &chunk(b"IHDR", &ihdr),
+            &chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]),
+            &chunk(b"IEND", &[]),
+        ]
+        .concat();
+        let e = econgrasp_runtime::input::parse_depth_png(&png).unwrap_err();
+        assert!(e.contains("claims 100000x100000"), "{e}");
+    }
 }

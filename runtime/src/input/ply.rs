@@ -227,7 +227,9 @@ fn ply_ascii(data: &[u8], elements: &[PlyElement], t: &PlyTargets) -> Result<Ply
             break;
         }
         if ei == vi {
-            out.reserve(el.count);
+            // Every value takes at least two bytes ("0 "): a header's count cannot make us
+            // reserve more than the body can hold.
+            out.reserve(el.count.min(data.len() / (2 * el.props.len().max(1))));
         }
         for r in 0..el.count {
             let mut p = [0f32; 3];
@@ -247,7 +249,12 @@ fn ply_ascii(data: &[u8], elements: &[PlyElement], t: &PlyTargets) -> Result<Ply
                         if !(n >= 0.0 && n.fract() == 0.0) {
                             return Err(format!("bad list count {n} in {} {r}", el.name));
                         }
-                        let mut f = Vec::with_capacity(if keep_list { n as usize } else { 0 });
+                        let cap = if keep_list {
+                            n.min(data.len() as f64 / 2.0)
+                        } else {
+                            0.0
+                        };
+                        let mut f = Vec::with_capacity(cap as usize);
                         for _ in 0..n as usize {
                             let i = next(&format!("{} {r}", el.name))?;
                             if keep_list {
@@ -335,10 +342,11 @@ fn ply_binary(
                             return Err(format!("negative list count in {} {r}", el.name));
                         }
                         let start = at + ct.size();
-                        at = start + n as usize * vt.size();
-                        if at > data.len() {
-                            return Err(trunc(el, r));
-                        }
+                        at = (n as usize)
+                            .checked_mul(vt.size())
+                            .and_then(|len| start.checked_add(len))
+                            .filter(|&end| end <= data.len())
+                            .ok_or_else(|| trunc(el, r))?;
                         if t.face == Some((ei, pi)) {
                             faces.push(
                                 data[start..at]

@@ -2,12 +2,22 @@
 
 use super::*;
 
+/// The largest image read: 4096 × 4096 pixels, more than any depth camera's frame (the header
+/// alone decides how much is allocated, so a few bytes could otherwise ask for gigabytes).
+pub const MAX_PNG_PIXELS: u64 = 4096 * 4096;
+
 fn decode_png(bytes: &[u8]) -> Result<(png::OutputInfo, Vec<u8>), String> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::IDENTITY);
     let mut reader = dec
         .read_info()
         .map_err(|e| format!("not a readable PNG: {e}"))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if w as u64 * h as u64 > MAX_PNG_PIXELS {
+        return Err(format!(
+            "the PNG claims {w}x{h} pixels, more than the {MAX_PNG_PIXELS} read"
+        ));
+    }
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let info = reader
         .next_frame(&mut buf)
