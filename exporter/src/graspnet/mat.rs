@@ -291,7 +291,10 @@ fn parse_matrix(b: &[u8]) -> Result<Option<MatArray>> {
     let name = String::from_utf8_lossy(name).to_string();
     let (ty, real, _at) = element(b, at)?;
     let data = numeric(ty, real).with_context(|| format!("mat: variable '{name}'"))?;
-    let n: usize = dims.iter().product();
+    let n = dims
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .with_context(|| format!("mat: variable '{name}' has impossible dims {dims:?}"))?;
     ensure!(
         data.len() == n,
         "mat: variable '{name}' has dims {dims:?} but {} values",

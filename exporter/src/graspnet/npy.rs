@@ -224,7 +224,8 @@ fn parse_header(text: &str) -> Result<Header> {
     ensure!(q == '\'' || q == '"', "npy: unsupported descr {d}");
     let end = d[1..].find(q).context("npy: malformed descr")?;
     let descr = &d[1..1 + end];
-    let (order, code) = descr.split_at(1.min(descr.len()));
+    // The byte-order mark is one character; `descr` can hold any text (split at a char).
+    let (order, code) = descr.split_at(descr.chars().next().map_or(0, char::len_utf8));
     let (big_endian, code) = match order {
         "<" | "=" | "|" => (false, code),
         ">" => (true, code),
@@ -261,6 +262,10 @@ fn parse_header(text: &str) -> Result<Header> {
             );
         }
     }
+    shape
+        .iter()
+        .try_fold(kind.size(), |a, &d| a.checked_mul(d))
+        .with_context(|| format!("npy: shape {shape:?} is too large"))?;
     Ok(Header {
         kind,
         big_endian,
@@ -272,10 +277,16 @@ fn parse_header(text: &str) -> Result<Header> {
 /// Reads a whole `.npy` stream.
 pub fn read_npy<R: Read>(r: &mut R) -> Result<NpyArray> {
     let h = read_header(r)?;
-    let n = h.len();
-    let mut raw = vec![0u8; n * h.kind.size()];
-    r.read_exact(&mut raw)
-        .context("npy: data shorter than the shape says")?;
+    let bytes = (h.len() * h.kind.size()) as u64;
+    // Read what is there, up to what the shape says: a header cannot make us allocate more
+    // than the stream holds.
+    let mut raw = Vec::new();
+    r.take(bytes).read_to_end(&mut raw)?;
+    ensure!(
+        raw.len() as u64 == bytes,
+        "npy: data shorter than the shape says ({} of {bytes} bytes)",
+        raw.len()
+    );
     let data = decode(&raw, h.kind, h.big_endian);
     let data = if h.fortran_order && h.shape.len() > 1 {
         fortran_to_c(data, &h.shape)
@@ -299,8 +310,13 @@ pub fn read_npy_last_axis_f32<R: Read>(r: &mut R, k: usize) -> Result<(Vec<usize
         h.kind
     );
     let rows = h.len() / last;
-    let mut out = Vec::with_capacity(rows);
     let row_bytes = last * size;
+    ensure!(
+        row_bytes <= 1 << 26,
+        "npy: rows of {last} values are too long"
+    );
+    // Grown as rows arrive: the header alone must not decide how much is allocated.
+    let mut out = Vec::with_capacity(rows.min(1 << 20));
     let chunk_rows = (1 << 20) / row_bytes.max(1) + 1;
     let mut buf = vec![0u8; chunk_rows * row_bytes];
     let mut done = 0;
