@@ -310,11 +310,11 @@ pub fn read_npy_last_axis_f32<R: Read>(r: &mut R, k: usize) -> Result<(Vec<usize
         h.kind
     );
     let rows = h.len() / last;
-    let row_bytes = last * size;
-    ensure!(
-        row_bytes <= 1 << 26,
-        "npy: rows of {last} values are too long"
-    );
+    // (A shape with a zero elsewhere, like (0, 2^62), passes the header's size check.)
+    let row_bytes = last
+        .checked_mul(size)
+        .filter(|&b| b <= 1 << 26)
+        .with_context(|| format!("npy: rows of {last} values are too long"))?;
     // Grown as rows arrive: the header alone must not decide how much is allocated.
     let mut out = Vec::with_capacity(rows.min(1 << 20));
     let chunk_rows = (1 << 20) / row_bytes.max(1) + 1;

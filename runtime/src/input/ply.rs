@@ -226,10 +226,13 @@ fn ply_ascii(data: &[u8], elements: &[PlyElement], t: &PlyTargets) -> Result<Ply
         if ei > t.last() {
             break;
         }
+        if el.props.is_empty() {
+            continue; // its rows hold nothing (and a huge count would loop for nothing)
+        }
         if ei == vi {
             // Every value takes at least two bytes ("0 "): a header's count cannot make us
             // reserve more than the body can hold.
-            out.reserve(el.count.min(data.len() / (2 * el.props.len().max(1))));
+            out.reserve(el.count.min(data.len() / (2 * el.props.len())));
         }
         for r in 0..el.count {
             let mut p = [0f32; 3];
@@ -321,6 +324,9 @@ fn ply_binary(
                 ));
             }
             out.reserve(el.count);
+        }
+        if el.props.is_empty() {
+            continue; // as in ply_ascii
         }
         for r in 0..el.count {
             let mut p = [0f32; 3];
