@@ -3,9 +3,7 @@
 //! without panicking. The regression tests replay `exporter/fuzz/regressions/<target>/`.
 
 use crate::graspnet::{mat, npy, npz::Npz, xml};
-
-/// A fuzz target's body.
-pub type Target = fn(&[u8]);
+use econgrasp_runtime::fuzz::Target;
 
 /// Every target by name, for the regression replay.
 pub const TARGETS: [(&str, Target); 4] = [

@@ -2102,24 +2102,7 @@ mod fuzz_regressions {
     #[test]
     fn fuzz_regressions_and_seeds_do_not_panic() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
-        let mut replayed = 0;
-        for (target, body) in econgrasp_exporter::fuzz::TARGETS {
-            for dir in ["regressions", "corpus"] {
-                let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
-                    continue;
-                };
-                for e in entries {
-                    let path = e.unwrap().path();
-                    let name = path.file_name().unwrap().to_string_lossy().into_owned();
-                    if dir == "corpus" && !name.starts_with("seed-") {
-                        continue;
-                    }
-                    println!("{target}: {dir}/{name}");
-                    body(&std::fs::read(&path).unwrap());
-                    replayed += 1;
-                }
-            }
-        }
+        let replayed = econgrasp_runtime::fuzz::replay(&root, &econgrasp_exporter::fuzz::TARGETS);
         assert!(replayed > 0, "no seeds under {}", root.display());
     }
 }

@@ -8,6 +8,7 @@ use crate::ipc::validate::{validate_cloud, validate_depth};
 use crate::ipc::{DepthFrame, PointCloudFrame, MAX_CLOUD_POINTS, MAX_DEPTH_PIXELS};
 use crate::model_format::Model;
 use std::cell::RefCell;
+use std::path::Path;
 
 /// A fuzz target's body.
 pub type Target = fn(&[u8]);
@@ -21,6 +22,33 @@ pub const TARGETS: [(&str, Target); 6] = [
     ("ipc_frame", ipc_frame),
     ("detect_cloud", detect_cloud),
 ];
+
+/// Replays through `targets` every saved crash (`<fuzz_dir>/regressions/<target>/*`) and every
+/// seed (`<fuzz_dir>/corpus/<target>/seed-*`); returns how many inputs ran. Shared by both
+/// crates' regression tests (the exporter's targets are its own).
+pub fn replay(fuzz_dir: &Path, targets: &[(&str, Target)]) -> usize {
+    let mut replayed = 0;
+    for &(target, body) in targets {
+        for dir in ["regressions", "corpus"] {
+            let Ok(entries) = std::fs::read_dir(fuzz_dir.join(dir).join(target)) else {
+                continue;
+            };
+            for e in entries.flatten() {
+                let path = e.path();
+                let name = path.file_name().unwrap_or_default().to_string_lossy();
+                if dir == "corpus" && !name.starts_with("seed-") {
+                    continue;
+                }
+                println!("{target}: {dir}/{name}");
+                let bytes = std::fs::read(&path)
+                    .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+                body(&bytes);
+                replayed += 1;
+            }
+        }
+    }
+    replayed
+}
 
 /// A model file: refused with a reason, or loaded, and then an engine builds from it.
 pub fn model_file(data: &[u8]) {

@@ -17,8 +17,9 @@ use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-/// BatchNorm's epsilon and running-statistics momentum (PyTorch's defaults, as the paper's).
-pub const BN_EPS: f64 = 1e-5;
+/// BatchNorm's epsilon (one fact with the importer's folding) and running-statistics momentum
+/// (PyTorch's defaults, as the paper's).
+pub use econgrasp_runtime::model_format::state_dict::BN_EPS;
 pub const BN_MOMENTUM: f32 = 0.1;
 /// LayerNorm's epsilon.
 pub const LN_EPS: f64 = 1e-5;
