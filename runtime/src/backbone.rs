@@ -18,10 +18,11 @@ use std::time::Duration;
 use crate::cpu_time::stage_clock;
 
 use crate::kernel_map::{CoordHierarchy, KernelMap};
+use crate::kernels::rows::{residual_relu, residual_relu_into};
 use crate::kernels::{QuantBuf, Weights};
 use crate::model_format::{layer_spec, ArchConfig, FormatError, LayerSpec, WeightSource};
 use crate::nn::Dense;
-use crate::sparse_conv::{add_relu, OnesInputConv, SparseConv};
+use crate::sparse_conv::{OnesInputConv, SparseConv};
 use crate::voxel::VoxelError;
 
 /// The UNet's topology, the one list that the runtime's backbone, `bench` and the exporter's
@@ -163,65 +164,6 @@ enum BlockOut {
     Buf,
     /// In `res`, so that it outlives `buf`.
     Res,
-}
-
-/// [`add_relu`] (`y = max(y + r, 0)`, same bits: `max` gives +0 for a sum that is ±0 or NaN
-/// either way) on AVX-512 where the CPU has it.
-fn residual_relu(y: &mut [f32], r: &[f32]) {
-    let n = y.len().min(r.len());
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            let py = y.as_mut_ptr();
-            // SAFETY: the CPU has the feature; both hold `n` floats.
-            return unsafe { residual_relu_avx512(py, py, r.as_ptr(), n) };
-        }
-    }
-    add_relu(y, r)
-}
-
-/// [`residual_relu`] with the sum stored in `r`: `r = max(y + r, 0)`, the same operations in
-/// the same order, hence the same bits.
-fn residual_relu_into(y: &[f32], r: &mut [f32]) {
-    let n = y.len().min(r.len());
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            let pr = r.as_mut_ptr();
-            // SAFETY: the CPU has the feature; both hold `n` floats.
-            return unsafe { residual_relu_avx512(pr, y.as_ptr(), pr, n) };
-        }
-    }
-    for (a, &v) in r.iter_mut().zip(y) {
-        *a = (v + *a).max(0.0);
-    }
-}
-
-/// `dst[i] = max(y[i] + r[i], 0)` for `i < n`; `dst` may be `y` or `r` (each element is read
-/// before it is written).
-///
-/// # Safety
-/// The CPU has AVX-512F; the pointers are valid for `n` floats.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn residual_relu_avx512(dst: *mut f32, py: *const f32, pr: *const f32, n: usize) {
-    use std::arch::x86_64::*;
-    let zero = _mm512_setzero_ps();
-    let mut i = 0;
-    while i < n {
-        let m = if n - i >= 16 {
-            u16::MAX
-        } else {
-            ((1u32 << (n - i)) - 1) as u16
-        };
-        let v = _mm512_add_ps(
-            _mm512_maskz_loadu_ps(m, py.add(i)),
-            _mm512_maskz_loadu_ps(m, pr.add(i)),
-        );
-        // vmaxps(v, 0): v where v > 0, else the second operand (+0, also for NaN).
-        _mm512_mask_storeu_ps(dst.add(i), m, _mm512_max_ps(v, zero));
-        i += 16;
-    }
 }
 
 fn request(
@@ -659,29 +601,6 @@ mod tests {
     use super::*;
     use crate::model_format::{layers, LayerKind};
     use std::collections::HashMap;
-
-    /// The residual joins give the portable one's bits, on odd lengths, with zeros of both
-    /// signs and NaNs.
-    #[test]
-    fn residual_joins_match_the_portable_loop() {
-        let u = crate::golden::uniform(11, 80_000);
-        let mut v: Vec<f32> = u.iter().map(|&x| x as f32).collect();
-        for i in (0..v.len()).step_by(13) {
-            v[i] = [0.0, -0.0, f32::NAN, -f32::NAN, 1e-45, -1e-45][i % 6];
-        }
-        let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-        for len in [0usize, 1, 15, 16, 17, 1000, 39_001] {
-            let r = &v[999..999 + len];
-            let mut want = v[..len].to_vec();
-            add_relu(&mut want, r);
-            let mut got = v[..len].to_vec();
-            residual_relu(&mut got, r);
-            assert_eq!(bits(&got), bits(&want), "len {len}");
-            let mut into = r.to_vec();
-            residual_relu_into(&v[..len], &mut into);
-            assert_eq!(bits(&into), bits(&want), "into, len {len}");
-        }
-    }
 
     /// Random weights for any layer, recording the names asked for.
     struct RandomSource {

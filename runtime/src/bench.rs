@@ -546,24 +546,6 @@ pub const PROBE_STEPS: u32 = 200_000;
 /// Steps of its scalar chain: about 1 ms there too.
 pub const PROBE_SCALAR_STEPS: u32 = 500_000;
 
-/// `steps` rounds of `x = x·m + b` over 256 floats (16 vectors of 16): enough independent
-/// chains to keep the vector units busy, 1 KB of stack, the same instructions every call.
-#[inline(always)]
-fn probe_body(steps: u32, seed: f32) -> f32 {
-    let mut acc = [seed; 256];
-    let (m, b) = (1.0 - 1e-7 * seed, 1e-7 * seed);
-    for _ in 0..steps {
-        for v in acc.iter_mut() {
-            *v = *v * m + b;
-        }
-    }
-    acc.iter().sum()
-}
-
-widest_vectors! {
-    fn probe_kernel(steps: u32, seed: f32) -> f32 = probe_body;
-}
-
 /// `steps` xorshift steps, each depending on the last: latency-bound scalar work, which a
 /// sibling hyperthread's vector load barely slows but a stolen or slowed-down CPU does.
 fn probe_scalar(steps: u32, seed: u64) -> u64 {
@@ -597,7 +579,7 @@ pub fn host_probe() -> HostProbe {
     let (vector, scalar) = (AtomicU64::new(0), AtomicU64::new(0));
     crate::kernels::run_tasks(crate::kernels::threads(), &|t| {
         let t0 = std::time::Instant::now();
-        std::hint::black_box(probe_kernel(
+        std::hint::black_box(crate::kernels::probe::probe(
             PROBE_STEPS,
             std::hint::black_box(1.0 + t as f32),
         ));

@@ -39,149 +39,16 @@ impl Cylinder {
         rots: &[[f32; 9]],
         idx: &mut [u32],
     ) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has the feature.
-                return unsafe { self.query_avx512(points, centres, rots, idx) };
-            }
-        }
-        self.query_scalar(points, centres, rots, idx)
+        crate::kernels::cylinder::query(&self.shape(), points, centres, rots, idx)
     }
 
-    /// [`Self::query`] one point at a time (the reference of the vector path).
-    fn query_scalar(
-        &self,
-        points: &[[f32; 3]],
-        centres: &[[f32; 3]],
-        rots: &[[f32; 9]],
-        idx: &mut [u32],
-    ) {
-        let ns = self.nsample;
-        for ((c, r), slots) in centres.iter().zip(rots).zip(idx.chunks_exact_mut(ns)) {
-            slots.fill(0);
-            let mut cnt = 0;
-            for (k, p) in points.iter().enumerate() {
-                if self.inside(c, r, p) && Self::keep(slots, &mut cnt, k) {
-                    break;
-                }
-            }
-        }
-    }
-
-    /// Whether `p` lies in the cylinder of centre `c` and rotation `r` (the CUDA kernel's test).
-    #[inline(always)]
-    fn inside(&self, c: &[f32; 3], r: &[f32; 9], p: &[f32; 3]) -> bool {
-        let r2 = self.radius * self.radius;
-        let (x, y, z) = (p[0] - c[0], p[1] - c[1], p[2] - c[2]);
-        let x_rot = r[0] * x + r[3] * y + r[6] * z;
-        let y_rot = r[1] * x + r[4] * y + r[7] * z;
-        let z_rot = r[2] * x + r[5] * y + r[8] * z;
-        y_rot * y_rot + z_rot * z_rot < r2 && x_rot > self.hmin && x_rot < self.hmax
-    }
-
-    /// Records hit `k` in `slots` (the first hit fills them all); true once they are full.
-    #[inline(always)]
-    fn keep(slots: &mut [u32], cnt: &mut usize, k: usize) -> bool {
-        if *cnt == 0 {
-            slots.fill(k as u32);
-        }
-        slots[*cnt] = k as u32;
-        *cnt += 1;
-        *cnt == slots.len()
-    }
-
-    /// [`Self::query_scalar`] 16 points a step: the points' coordinates deinterleaved from
-    /// three loads by two-source permutes, the test in the same IEEE operations in the same
-    /// order (no FMA; ordered compares are false for NaN, as the scalar `<`/`>`), the hits of
-    /// the step taken in index order from the mask. The last < 16 points go the scalar way.
-    ///
-    /// # Safety
-    /// The CPU has AVX-512F.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn query_avx512(
-        &self,
-        points: &[[f32; 3]],
-        centres: &[[f32; 3]],
-        rots: &[[f32; 9]],
-        idx: &mut [u32],
-    ) {
-        use std::arch::x86_64::*;
-        let ns = self.nsample;
-        let n = points.len();
-        let full = n / 16 * 16;
-        let base = points.as_ptr() as *const f32;
-        // Lane j of the first permute takes element 3j + a of (v0, v1) (j < 11 − (a == 2)); the
-        // second keeps those lanes and takes the rest, 3j + a − 32, from v2 (index 16 + that).
-        let perm = |a: i32| {
-            let first: [i32; 16] = std::array::from_fn(|j| (3 * j as i32 + a).min(31));
-            let second: [i32; 16] = std::array::from_fn(|j| {
-                let e = 3 * j as i32 + a;
-                if e < 32 {
-                    j as i32
-                } else {
-                    16 + e - 32
-                }
-            });
-            (
-                _mm512_loadu_si512(first.as_ptr() as *const _),
-                _mm512_loadu_si512(second.as_ptr() as *const _),
-            )
-        };
-        let (px0, px1) = perm(0);
-        let (py0, py1) = perm(1);
-        let (pz0, pz1) = perm(2);
-        let r2 = _mm512_set1_ps(self.radius * self.radius);
-        let (hmin, hmax) = (_mm512_set1_ps(self.hmin), _mm512_set1_ps(self.hmax));
-        for ((c, r), slots) in centres.iter().zip(rots).zip(idx.chunks_exact_mut(ns)) {
-            slots.fill(0);
-            let mut cnt = 0;
-            let cv = c.map(|v| _mm512_set1_ps(v));
-            let rv = r.map(|v| _mm512_set1_ps(v));
-            let mut k0 = 0;
-            let mut done = false;
-            while k0 < full && !done {
-                let p = base.add(3 * k0);
-                let (v0, v1, v2) = (
-                    _mm512_loadu_ps(p),
-                    _mm512_loadu_ps(p.add(16)),
-                    _mm512_loadu_ps(p.add(32)),
-                );
-                let de = |a: __m512i, b: __m512i| {
-                    _mm512_permutex2var_ps(_mm512_permutex2var_ps(v0, a, v1), b, v2)
-                };
-                let x = _mm512_sub_ps(de(px0, px1), cv[0]);
-                let y = _mm512_sub_ps(de(py0, py1), cv[1]);
-                let z = _mm512_sub_ps(de(pz0, pz1), cv[2]);
-                let rot = |a: usize, b: usize, c: usize| {
-                    _mm512_add_ps(
-                        _mm512_add_ps(_mm512_mul_ps(rv[a], x), _mm512_mul_ps(rv[b], y)),
-                        _mm512_mul_ps(rv[c], z),
-                    )
-                };
-                let (xr, yr, zr) = (rot(0, 3, 6), rot(1, 4, 7), rot(2, 5, 8));
-                let d2 = _mm512_add_ps(_mm512_mul_ps(yr, yr), _mm512_mul_ps(zr, zr));
-                let mut hits = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(d2, r2)
-                    & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(xr, hmin)
-                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(xr, hmax);
-                while hits != 0 {
-                    let k = k0 + hits.trailing_zeros() as usize;
-                    hits &= hits - 1;
-                    if Self::keep(slots, &mut cnt, k) {
-                        done = true;
-                        break;
-                    }
-                }
-                k0 += 16;
-            }
-            if !done {
-                for (k, p) in points.iter().enumerate().skip(full) {
-                    if self.inside(c, r, p) && Self::keep(slots, &mut cnt, k) {
-                        break;
-                    }
-                }
-            }
+    /// The cylinder as the query kernels take it.
+    pub(crate) fn shape(&self) -> crate::kernels::cylinder::Shape {
+        crate::kernels::cylinder::Shape {
+            radius: self.radius,
+            hmin: self.hmin,
+            hmax: self.hmax,
+            nsample: self.nsample,
         }
     }
 
@@ -244,7 +111,7 @@ mod tests {
         assert_eq!(idx, want);
     }
 
-    /// The vector path gives the scalar lists on clouds of every length 0..70 and 1000 (tails,
+    /// Every vector level gives the portable lists on clouds of every length 0..70 and 1000 (tails,
     /// a full list in mid-step, lists that never fill), with NaN and infinite points.
     #[test]
     fn query_paths_agree() {
@@ -266,9 +133,12 @@ mod tests {
                 .collect();
             let mut want = vec![7u32; centres.len() * 16];
             let mut got = want.clone();
-            c.query_scalar(&pts, &centres, &rots, &mut want);
-            c.query(&pts, &centres, &rots, &mut got);
-            assert_eq!(got, want, "{n} points over {w} m");
+            use crate::kernels::{cylinder::query_on, Simd};
+            query_on(Simd::Portable, &c.shape(), &pts, &centres, &rots, &mut want);
+            for simd in Simd::available() {
+                query_on(simd, &c.shape(), &pts, &centres, &rots, &mut got);
+                assert_eq!(got, want, "{n} points over {w} m, {simd:?}");
+            }
         }
     }
 

@@ -18,16 +18,15 @@
 //! The distances, and so the picks, are exactly those of the serial kernel; ties go to the
 //! smallest candidate index as there.
 
+use crate::kernels::fps::{Blocks, BLOCK, BLOCK_LANES};
+use crate::kernels::Simd;
+
 /// Most seeds any preset samples (the paper's 1024).
 pub const MAX_SEEDS: usize = 1024;
 
 /// Seed indices into the point array (not into the candidate list).
 pub type Seeds = heapless::Vec<u32, MAX_SEEDS>;
 
-/// Points per block (two AVX-512 vectors).
-const BLOCK: usize = 32;
-/// Blocks are tested 16 at a time: the block arrays are padded to a multiple of this.
-const BLOCK_LANES: usize = 16;
 /// Cells per axis of the Morton order (an 18-bit code, sorted in two 9-bit radix passes):
 /// about 2 cm on a table-top frame, fine enough for compact blocks.
 const CELL_BITS: u32 = 6;
@@ -98,7 +97,7 @@ impl Fps {
     /// Samples `min(m, MAX_SEEDS)` seeds among `points[candidates[..]]` into `out` (cleared first).
     /// Candidates beyond the capacity are ignored (the caller subsamples; nothing reallocates).
     pub fn sample(&mut self, points: &[[f32; 3]], candidates: &[u32], m: usize, out: &mut Seeds) {
-        self.sample_on(points, candidates, m, out, Path::detect());
+        self.sample_on(points, candidates, m, out, Simd::active());
     }
 
     fn sample_on(
@@ -107,7 +106,7 @@ impl Fps {
         candidates: &[u32],
         m: usize,
         out: &mut Seeds,
-        path: Path,
+        simd: Simd,
     ) {
         out.clear();
         let n = candidates.len().min(self.capacity());
@@ -119,23 +118,21 @@ impl Fps {
         // `out` has room for MAX_SEEDS, so the pushes below cannot fail.
         let _ = out.push(candidates[0]);
         let mut old = 0usize;
+        let mut blocks = Blocks {
+            x: &self.x,
+            y: &self.y,
+            z: &self.z,
+            d: &mut self.d,
+            orig: &self.orig,
+            lo: [self.lo[0].as_slice(), &self.lo[1], &self.lo[2]],
+            hi: [self.hi[0].as_slice(), &self.hi[1], &self.hi[2]],
+            bmax: &mut self.bmax,
+            lb: &mut self.lb,
+        };
         for _ in 1..m.min(MAX_SEEDS) {
             let c = points[candidates[old] as usize];
-            let best = match path {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `Path::detect` chose it because the CPU has the feature.
-                Path::Avx512 => unsafe { self.update_avx512(c) },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: as above.
-                Path::Avx2 => unsafe { self.update_avx2(c) },
-                Path::Portable => self.update(c),
-            };
-            old = match path {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: as above.
-                Path::Avx512 => unsafe { self.argmax_avx512(best) },
-                _ => self.argmax(best),
-            };
+            let best = crate::kernels::fps::update_on(simd, &mut blocks, c);
+            old = crate::kernels::fps::argmax_on(simd, &blocks, best);
             let _ = out.push(candidates[old]);
         }
     }
@@ -280,182 +277,6 @@ impl Fps {
             *at += 1;
         }
     }
-
-    /// The candidate position of the pick after an update whose largest distance is `best`:
-    /// the smallest position among the slots holding `best` (0 when every candidate is skipped).
-    fn argmax(&self, best: f32) -> usize {
-        if best < 0.0 {
-            return 0;
-        }
-        let mut pick = u32::MAX;
-        for (b, _) in self.bmax.iter().enumerate().filter(|(_, &m)| m == best) {
-            let r = b * BLOCK..(b + 1) * BLOCK;
-            for (&d, &o) in self.d[r.clone()].iter().zip(&self.orig[r]) {
-                if d == best && o < pick {
-                    pick = o;
-                }
-            }
-        }
-        pick as usize
-    }
-
-    /// One FPS step without SIMD intrinsics: lowers the distances to the pick `c` in every
-    /// block it can reach and returns the largest distance left (−1 when every candidate is
-    /// skipped). The box bounds of all blocks are computed first, in a loop that vectorises.
-    #[inline(always)]
-    fn update(&mut self, c: [f32; 3]) -> f32 {
-        let nb = self.bmax.len();
-        let lbv = &mut self.lb[..nb];
-        let ([lx, ly, lz], [hx, hy, hz]) = (&self.lo, &self.hi);
-        let (lx, ly, lz, hx, hy, hz) = (
-            &lx[..nb],
-            &ly[..nb],
-            &lz[..nb],
-            &hx[..nb],
-            &hy[..nb],
-            &hz[..nb],
-        );
-        let gap = |l: f32, h: f32, c: f32| {
-            let (l, h) = (l - c, c - h);
-            let g = if l > h { l } else { h };
-            if g > 0.0 {
-                g
-            } else {
-                0.0
-            }
-        };
-        for (b, lb) in lbv.iter_mut().enumerate() {
-            let (gx, gy, gz) = (
-                gap(lx[b], hx[b], c[0]),
-                gap(ly[b], hy[b], c[1]),
-                gap(lz[b], hz[b], c[2]),
-            );
-            *lb = gx * gx + gy * gy + gz * gz;
-        }
-        let mut best = -1f32;
-        for (b, &lb) in lbv.iter().enumerate() {
-            if lb < self.bmax[b] {
-                let r = b * BLOCK..(b + 1) * BLOCK;
-                let (x, y, z) = (&self.x[r.clone()], &self.y[r.clone()], &self.z[r.clone()]);
-                let d = &mut self.d[r];
-                let mut m = [-1f32; 16];
-                for k0 in (0..BLOCK).step_by(16) {
-                    for (l, ml) in m.iter_mut().enumerate() {
-                        let k = k0 + l;
-                        let (dx, dy, dz) = (x[k] - c[0], y[k] - c[1], z[k] - c[2]);
-                        let dk = dx * dx + dy * dy + dz * dz;
-                        let d2 = if dk < d[k] { dk } else { d[k] };
-                        d[k] = d2;
-                        *ml = if d2 > *ml { d2 } else { *ml };
-                    }
-                }
-                self.bmax[b] = m.iter().fold(-1f32, |a, &v| if v > a { v } else { a });
-            }
-            best = if self.bmax[b] > best {
-                self.bmax[b]
-            } else {
-                best
-            };
-        }
-        best
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn update_avx2(&mut self, c: [f32; 3]) -> f32 {
-        // The portable step compiled for AVX2 (no FMA contraction happens without `mul_add`).
-        self.update(c)
-    }
-
-    /// [`update`](Self::update) on AVX-512: 16 blocks' boxes tested at once, a block's 32
-    /// points in two vectors.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn update_avx512(&mut self, c: [f32; 3]) -> f32 {
-        use std::arch::x86_64::*;
-        let (cx, cy, cz) = (
-            _mm512_set1_ps(c[0]),
-            _mm512_set1_ps(c[1]),
-            _mm512_set1_ps(c[2]),
-        );
-        let zero = _mm512_setzero_ps();
-        let nb = self.bmax.len();
-        debug_assert!(nb.is_multiple_of(BLOCK_LANES) && self.d.len() >= nb * BLOCK);
-        let (xp, yp, zp, dp) = (
-            self.x.as_ptr(),
-            self.y.as_ptr(),
-            self.z.as_ptr(),
-            self.d.as_mut_ptr(),
-        );
-        let bp = self.bmax.as_mut_ptr();
-        let mut best = _mm512_set1_ps(-1.0);
-        let gap = |lo: *const f32, hi: *const f32, c: __m512| {
-            let l = _mm512_sub_ps(_mm512_loadu_ps(lo), c);
-            let h = _mm512_sub_ps(c, _mm512_loadu_ps(hi));
-            _mm512_max_ps(_mm512_max_ps(l, h), zero)
-        };
-        let mut b0 = 0;
-        while b0 < nb {
-            let gx = gap(self.lo[0].as_ptr().add(b0), self.hi[0].as_ptr().add(b0), cx);
-            let gy = gap(self.lo[1].as_ptr().add(b0), self.hi[1].as_ptr().add(b0), cy);
-            let gz = gap(self.lo[2].as_ptr().add(b0), self.hi[2].as_ptr().add(b0), cz);
-            let lb = _mm512_add_ps(
-                _mm512_add_ps(_mm512_mul_ps(gx, gx), _mm512_mul_ps(gy, gy)),
-                _mm512_mul_ps(gz, gz),
-            );
-            let mut reach = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(lb, _mm512_loadu_ps(bp.add(b0)));
-            while reach != 0 {
-                let b = b0 + reach.trailing_zeros() as usize;
-                reach &= reach - 1;
-                let mut m = _mm512_set1_ps(-1.0);
-                for s in (b * BLOCK..(b + 1) * BLOCK).step_by(16) {
-                    let dx = _mm512_sub_ps(_mm512_loadu_ps(xp.add(s)), cx);
-                    let dy = _mm512_sub_ps(_mm512_loadu_ps(yp.add(s)), cy);
-                    let dz = _mm512_sub_ps(_mm512_loadu_ps(zp.add(s)), cz);
-                    let dk = _mm512_add_ps(
-                        _mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)),
-                        _mm512_mul_ps(dz, dz),
-                    );
-                    // min_ps(a, b) is `a < b ? a : b`, the kernel's `min`.
-                    let d2 = _mm512_min_ps(dk, _mm512_loadu_ps(dp.add(s)));
-                    _mm512_storeu_ps(dp.add(s), d2);
-                    m = _mm512_max_ps(m, d2);
-                }
-                *bp.add(b) = _mm512_reduce_max_ps(m);
-            }
-            best = _mm512_max_ps(best, _mm512_loadu_ps(bp.add(b0)));
-            b0 += BLOCK_LANES;
-        }
-        _mm512_reduce_max_ps(best)
-    }
-
-    /// [`argmax`](Self::argmax) on AVX-512.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn argmax_avx512(&self, best: f32) -> usize {
-        use std::arch::x86_64::*;
-        if best < 0.0 {
-            return 0;
-        }
-        let bv = _mm512_set1_ps(best);
-        let (bp, dp) = (self.bmax.as_ptr(), self.d.as_ptr());
-        let mut pick = u32::MAX;
-        for b0 in (0..self.bmax.len()).step_by(BLOCK_LANES) {
-            let mut hit = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_loadu_ps(bp.add(b0)), bv);
-            while hit != 0 {
-                let b = b0 + hit.trailing_zeros() as usize;
-                hit &= hit - 1;
-                for s in (b * BLOCK..(b + 1) * BLOCK).step_by(16) {
-                    let mut eq = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_loadu_ps(dp.add(s)), bv);
-                    while eq != 0 {
-                        pick = pick.min(self.orig[s + eq.trailing_zeros() as usize]);
-                        eq &= eq - 1;
-                    }
-                }
-            }
-        }
-        pick as usize
-    }
 }
 
 /// `SPREAD[v]`: the bits of a cell index moved to every third bit (Morton interleave).
@@ -472,31 +293,6 @@ const SPREAD: [u32; 1 << CELL_BITS] = {
     }
     t
 };
-
-/// The widest update step the CPU runs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Path {
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    Portable,
-}
-
-impl Path {
-    fn detect() -> Path {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                return Path::Avx512;
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                return Path::Avx2;
-            }
-        }
-        Path::Portable
-    }
-}
 
 #[cfg(test)]
 mod tests {
@@ -615,16 +411,7 @@ mod tests {
     /// duplicates (exact ties), points at the origin, candidate subsets and partial blocks.
     #[test]
     fn every_path_matches_the_serial_kernel_on_3d_clouds() {
-        let mut paths = vec![Path::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                paths.push(Path::Avx2);
-            }
-            if std::is_x86_feature_detected!("avx512f") {
-                paths.push(Path::Avx512);
-            }
-        }
+        let paths: Vec<Simd> = Simd::available().collect();
         let mut f = Fps::new(6000);
         for (n, m, seed) in [
             (6000usize, 1024usize, 7u64),
@@ -695,7 +482,7 @@ mod tests {
                 f.layout(&pts, &cand);
             }
             eprint!("n={n} m={m} cpu µs: layout {}", (ns() - t0) / 10_000);
-            for path in [Path::Portable, Path::detect()] {
+            for path in [Simd::Portable, Simd::active()] {
                 let t0 = ns();
                 for _ in 0..10 {
                     f.sample_on(&pts, &cand, m, &mut out, path);

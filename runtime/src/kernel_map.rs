@@ -174,7 +174,15 @@ impl KernelMap {
             // region (rows are disjoint; region w has room for n pairs).
             unsafe {
                 let cur = std::slice::from_raw_parts_mut(cur.get(), half);
-                search(&grid.cell, rows, cells, off, cur, inp.get(), out.get());
+                crate::kernels::kernel_map::search(
+                    &grid.cell,
+                    rows,
+                    cells,
+                    off,
+                    cur,
+                    inp.get(),
+                    out.get(),
+                );
             }
         };
         if parallel {
@@ -247,79 +255,6 @@ impl KernelMap {
 
 /// Lookups (voxels × searched offsets) from which a grid search splits over the pool.
 const PARALLEL_LOOKUPS: usize = 1 << 18;
-
-/// The voxel-major grid search of rows `rows`: for each voxel and searched offset, the
-/// neighbour's row is written at the offset's cursor, which advances only on a hit.
-///
-/// # Safety
-/// `inp`/`out` have room at every cursor for one pair per row of `rows`, and every
-/// `cell + off` indexes `cells`.
-unsafe fn search(
-    cell: &[u32],
-    rows: std::ops::Range<usize>,
-    cells: &[u32],
-    off: &[i64],
-    cur: &mut [usize],
-    inp: *mut u32,
-    out: *mut u32,
-) {
-    let mut first = rows.start;
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            first = search_avx512(cell, rows.clone(), cells, off, cur, inp, out);
-        }
-    }
-    for (i, &c) in cell.iter().enumerate().take(rows.end).skip(first) {
-        for (&o, at) in off.iter().zip(cur.iter_mut()) {
-            let j = cells[(c as i64 + o) as usize];
-            *inp.add(*at) = j.wrapping_sub(1);
-            *out.add(*at) = i as u32;
-            *at += (j != 0) as usize;
-        }
-    }
-}
-
-/// [`search`] on AVX-512, 16 voxels at a time: one gather per offset, the hits
-/// compress-stored at the offset's cursor. Returns the first row it did not handle (the
-/// caller does the last < 16).
-///
-/// # Safety
-/// As [`search`], and the CPU has AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn search_avx512(
-    cell: &[u32],
-    rows: std::ops::Range<usize>,
-    cells: &[u32],
-    off: &[i64],
-    cur: &mut [usize],
-    inp: *mut u32,
-    out: *mut u32,
-) -> usize {
-    use std::arch::x86_64::*;
-    if cells.len() > i32::MAX as usize {
-        return rows.start;
-    }
-    let one = _mm512_set1_epi32(1);
-    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let base = cells.as_ptr() as *const i32;
-    let mut i0 = rows.start;
-    while i0 + 16 <= rows.end {
-        let c = _mm512_loadu_si512(cell.as_ptr().add(i0) as *const _);
-        let ids = _mm512_add_epi32(_mm512_set1_epi32(i0 as i32), lanes);
-        for (&o, at) in off.iter().zip(cur.iter_mut()) {
-            let idx = _mm512_add_epi32(c, _mm512_set1_epi32(o as i32));
-            let j = _mm512_i32gather_epi32::<4>(idx, base);
-            let hit = _mm512_test_epi32_mask(j, j);
-            _mm512_mask_compressstoreu_epi32(inp.add(*at) as *mut _, hit, _mm512_sub_epi32(j, one));
-            _mm512_mask_compressstoreu_epi32(out.add(*at) as *mut _, hit, ids);
-            *at += hit.count_ones() as usize;
-        }
-        i0 += 16;
-    }
-    i0
-}
 
 /// Dense lookup over the padded bounding box of one coordinate set, in stride units: cell →
 /// row + 1 (0: empty). Zero between uses: only the set's own cells are written, then reset.

@@ -6,8 +6,12 @@
 
 use crate::kernel_map::KernelMap;
 use crate::kernels::pool::{SharedMut, ThreadPool};
+use crate::kernels::rows::{bias_relu_strided, copy_columns};
 use crate::kernels::{PackedMatrix, QuantBuf, Weights, PAR_MIN_FLOPS};
 use crate::model_format::{FormatError, LayerKind, LayerSpec};
+
+/// Bias and ReLU after a convolution, and the residual join: the kernels' (`kernels::rows`).
+pub use crate::kernels::rows::{add_relu, bias_relu};
 
 /// Pairs per kernel call (keeps each call's output rows in cache).
 const CHUNK: usize = 2048;
@@ -334,66 +338,6 @@ fn is_sorted(v: &[u32]) -> bool {
         .all(|(a, b)| a.iter().zip(b).fold(0u32, |d, (x, y)| d | (x > y) as u32) == 0)
 }
 
-/// `dst[r][col..col + cb] = b[r]` for every row of `dst` (rows `w` floats apart, `b` rows `cb`
-/// wide), in 64-byte moves on AVX-512 (a `memcpy` call per row costs about as much as the
-/// bytes it moves).
-fn copy_columns(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
-    if cb == 0 {
-        return;
-    }
-    assert!(
-        col + cb <= w,
-        "columns {col}..{} outside rows {w} wide",
-        col + cb
-    );
-    let n = dst.len() / w;
-    let b = &b[..n * cb];
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has the feature; `dst` holds `n` rows of `w`, `b` of `cb`.
-            return unsafe { copy_columns_avx512(dst, w, col, b, cb) };
-        }
-    }
-    copy_columns_portable(dst, w, col, b, cb);
-}
-
-/// [`copy_columns`] portably.
-fn copy_columns_portable(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
-    if cb == 0 {
-        return;
-    }
-    for (row, src) in dst.chunks_exact_mut(w).zip(b.chunks_exact(cb)) {
-        row[col..col + cb].copy_from_slice(src);
-    }
-}
-
-/// [`copy_columns_portable`] on AVX-512: 16 floats a move, a masked move for the last < 16.
-///
-/// # Safety
-/// The CPU has AVX-512F; `b` holds `cb` floats for every whole row of `dst` (`w` floats), and
-/// `col + cb <= w`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn copy_columns_avx512(dst: &mut [f32], w: usize, col: usize, b: &[f32], cb: usize) {
-    use std::arch::x86_64::*;
-    let n = dst.len() / w.max(1);
-    debug_assert!(b.len() >= n * cb && col + cb <= w);
-    let (o, pb) = (dst.as_mut_ptr(), b.as_ptr());
-    for r in 0..n {
-        let (d, s) = (o.add(r * w + col), pb.add(r * cb));
-        let mut j = 0;
-        while j + 16 <= cb {
-            _mm512_storeu_ps(d.add(j), _mm512_loadu_ps(s.add(j)));
-            j += 16;
-        }
-        if j < cb {
-            let m = ((1u32 << (cb - j)) - 1) as u16;
-            _mm512_mask_storeu_ps(d.add(j), m, _mm512_maskz_loadu_ps(m, s.add(j)));
-        }
-    }
-}
-
 /// [`bias_relu`] on rows `ldy` apart (columns `0..bias.len()` of each); the same operations,
 /// hence the same bits.
 fn bias_relu_rows(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) {
@@ -563,50 +507,6 @@ impl OnesInputConv {
             }
         }
         bias_relu(ys, &self.bias, relu);
-    }
-}
-
-widest_vectors! {
-    /// Adds `bias` to every row of `y` (rows are `bias.len()` wide), then ReLU when `relu`;
-    /// vectorised on AVX-512/AVX2 where present (the same add and max on every path: the
-    /// same bits).
-    pub fn bias_relu(y: &mut [f32], bias: &[f32], relu: bool) = bias_relu_body;
-}
-
-widest_vectors! {
-    /// [`bias_relu`] on the first `bias.len()` columns of rows `ldy` apart.
-    fn bias_relu_strided(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) =
-        bias_relu_strided_body;
-}
-
-#[inline(always)]
-fn bias_relu_strided_body(y: &mut [f32], ldy: usize, bias: &[f32], relu: bool) {
-    for row in y.chunks_mut(ldy) {
-        for (v, &b) in row.iter_mut().zip(bias) {
-            *v += b;
-            if relu {
-                *v = v.max(0.0);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn bias_relu_body(y: &mut [f32], bias: &[f32], relu: bool) {
-    for row in y.chunks_exact_mut(bias.len()) {
-        for (v, &b) in row.iter_mut().zip(bias) {
-            *v += b;
-            if relu {
-                *v = v.max(0.0);
-            }
-        }
-    }
-}
-
-/// The residual join of a BasicBlock: `y = relu(y + r)`.
-pub fn add_relu(y: &mut [f32], r: &[f32]) {
-    for (v, &a) in y.iter_mut().zip(r) {
-        *v = (*v + a).max(0.0);
     }
 }
 
@@ -1111,37 +1011,6 @@ mod tests {
                     check(&st, &dense, "by_offset");
                 }
             }
-        }
-    }
-
-    /// The column copy gives the portable loop's bits (and leaves the other columns alone), on
-    /// odd widths and lengths, with zeros of both signs and NaNs.
-    #[test]
-    fn copy_columns_matches_the_portable_loop() {
-        let mut v = rand_vec(160_000, 11);
-        for i in (0..v.len()).step_by(13) {
-            v[i] = [0.0, -0.0, f32::NAN, -f32::NAN, 1e-45, -1e-45][i % 6];
-        }
-        for (ca, cb, n) in [
-            (96, 16, 7),
-            (3, 17, 5),
-            (16, 0, 9),
-            (1, 1, 1),
-            (0, 5, 3),
-            (33, 31, 2100),
-        ] {
-            let w = ca + cb + 2;
-            let b = &v[7..7 + cb * n];
-            let mut want = v[1000..1000 + w * n].to_vec();
-            for r in 0..n {
-                want[r * w + ca..r * w + ca + cb].copy_from_slice(&b[r * cb..(r + 1) * cb]);
-            }
-            let mut portable = v[1000..1000 + w * n].to_vec();
-            copy_columns_portable(&mut portable, w, ca, b, cb);
-            assert_eq!(bits(&portable), bits(&want), "portable {ca} {cb} {n}");
-            let mut got = v[1000..1000 + w * n].to_vec();
-            copy_columns(&mut got, w, ca, b, cb);
-            assert_eq!(bits(&got), bits(&want), "{ca} {cb} {n}");
         }
     }
 

@@ -2097,6 +2097,7 @@ mod ipc {
 /// `runtime bench` end to end on a small model written here: JSON fields, zero allocations per
 /// frame after warm-up, finite numbers; and the `--compare-int8` report.
 mod bench {
+    use econgrasp_runtime::kernels;
     use econgrasp_runtime::model_format::{self, ArchConfig, Quantization};
     use std::path::PathBuf;
     use std::process::Command;
@@ -2228,6 +2229,14 @@ mod bench {
             );
             assert_eq!(v["threads"].as_u64(), Some(2));
             assert!(v["kernel_path"].as_str().is_some_and(|s| !s.is_empty()));
+            // Every kernel family's body, each one this CPU runs (the bench runs in its own
+            // process: `ECONGRASP_KERNEL` decides there as here).
+            let paths = v["kernel_paths"].as_object().expect("kernel_paths");
+            assert_eq!(paths.len(), kernels::KERNEL_FAMILIES.len(), "{paths:?}");
+            for (family, body) in kernels::kernel_paths() {
+                assert_eq!(paths[family].as_str(), Some(body), "{family}");
+                assert!(kernels::body_supported(body), "{family}: {body}");
+            }
             assert!(v["cpu"].as_str().is_some());
             let stages = v["stages"].as_array().unwrap();
             let names: Vec<&str> = stages.iter().map(|s| s["name"].as_str().unwrap()).collect();

@@ -2,6 +2,9 @@
 //! workspace box and mask), as bits, with SIMD bodies where the CPU has them.
 
 use super::*;
+pub(super) use crate::kernels::crop::{finite, keep};
+use crate::kernels::project::DepthRow;
+use crate::kernels::Simd;
 
 /// Which points of a cloud the engine keeps (inside the workspace box, not at the camera
 /// origin), as one bit per point, so the sampled points can be taken from the cloud without
@@ -156,12 +159,7 @@ impl CropMask {
         const AHEAD: usize = 16;
         let fetch = |c: u32| {
             let i = self.nth(c as usize);
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: a prefetch of any address has no effect on memory (SSE is baseline).
-            unsafe {
-                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                _mm_prefetch::<_MM_HINT_T0>(addr(i));
-            }
+            crate::kernels::crop::prefetch(addr(i));
             i
         };
         let mut ring = [0usize; AHEAD];
@@ -201,22 +199,6 @@ impl CropMask {
     }
 }
 
-#[inline]
-pub(super) fn finite(p: &[f32; 3]) -> bool {
-    p.iter().all(|v| v.is_finite())
-}
-
-#[inline]
-pub(super) fn keep(p: &[f32; 3], b: &[f32; 6]) -> bool {
-    p[0] >= b[0]
-        && p[0] <= b[1]
-        && p[1] >= b[2]
-        && p[1] <= b[3]
-        && p[2] >= b[4]
-        && p[2] <= b[5]
-        && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] > 0.0
-}
-
 /// Marks `keep` of every `stride`-th point of `cloud` into `bits` (one per strided point);
 /// with stride 1 also checks finiteness (`Err` of the first bad index).
 pub(super) fn mark(
@@ -248,20 +230,11 @@ pub(super) const NO_WORKSPACE: [f32; 6] = [
 /// Clouds from which the marking splits in two halves over the pool.
 pub(super) const PARALLEL_POINTS: usize = 1 << 16;
 
-/// [`mark`] with stride 1 on the widest vectors the CPU has; a large cloud in two halves
+/// [`mark`] with stride 1 on the kernels' active level (`kernels::crop`); a large cloud in two halves
 /// (split on a word boundary) on the pool. `Err` is the first non-finite index either way.
 pub(super) fn mark_split(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), usize> {
     let n = cloud.len();
-    let one = |c: &[[f32; 3]], bits: &mut [u64]| -> Result<(), usize> {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has the feature.
-                return unsafe { mark_avx512(c, b, bits) };
-            }
-        }
-        mark(c, 1, c.len(), b, bits)
-    };
+    let one = |c: &[[f32; 3]], bits: &mut [u64]| crate::kernels::crop::mark_points(c, b, bits);
     if n < PARALLEL_POINTS {
         return one(cloud, bits);
     }
@@ -298,8 +271,8 @@ pub(super) fn mark_depth_split(
     let p = frame.projector();
     let plain = *b == NO_WORKSPACE && p.always_kept(frame.width, frame.height);
     let mark = |range: std::ops::Range<usize>, bits: &mut [u64]| match plain {
-        true => Ok(mark_valid(frame, range, bits, true)),
-        false => mark_depth(frame, &p, range, b, bits, true),
+        true => Ok(mark_valid(frame, range, bits, Simd::active())),
+        false => mark_depth(frame, &p, range, b, bits, Simd::active()),
     };
     if n < PARALLEL_POINTS {
         return mark(0..n, bits);
@@ -333,278 +306,50 @@ pub(super) fn mark_depth_split(
 }
 
 /// [`mark_depth`] when every valid pixel's point is kept ([`Projector::always_kept`], no
-/// workspace box): the bits are the valid pixels. Returns their number.
-/// `simd`: on AVX-512 where the CPU has it (false: the portable loop, for tests).
+/// workspace box): the bits are the valid pixels. Returns their number. At level `simd`
+/// (`kernels::crop::mark_valid`).
 pub(super) fn mark_valid(
     f: &DepthFrame,
     range: std::ops::Range<usize>,
     bits: &mut [u64],
-    simd: bool,
+    simd: Simd,
 ) -> usize {
     debug_assert!(range.start.is_multiple_of(64));
-    let mut i = range.start;
-    #[cfg(target_arch = "x86_64")]
-    {
-        if simd && std::is_x86_feature_detected!("avx512bw") {
-            // SAFETY: the CPU has the feature; the range lies in the (valid) frame.
-            i = unsafe { mark_valid_avx512(f, range.clone(), bits) };
-        }
-    }
-    for k in i..range.end {
-        let j = k - range.start;
-        bits[j / 64] |= (f.valid(k) as u64) << (j % 64);
-    }
-    bits.iter().map(|w| w.count_ones() as usize).sum()
-}
-
-/// [`mark_valid`] on AVX-512 (BW), one word (64 pixels) at a time; returns the first pixel it
-/// did not handle.
-///
-/// # Safety
-/// The CPU has AVX-512BW; `range` lies in the frame and `bits` covers it.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn mark_valid_avx512(
-    f: &DepthFrame,
-    range: std::ops::Range<usize>,
-    bits: &mut [u64],
-) -> usize {
-    use std::arch::x86_64::*;
-    let d = f.depth.as_ptr();
-    let mut i = range.start;
-    let mut w = 0;
-    while i + 64 <= range.end {
-        let lo = _mm512_loadu_si512(d.add(i) as *const _);
-        let hi = _mm512_loadu_si512(d.add(i + 32) as *const _);
-        let mut m = (_mm512_test_epi16_mask(lo, lo) as u64)
-            | ((_mm512_test_epi16_mask(hi, hi) as u64) << 32);
-        if let Some(mask) = f.mask {
-            let mv = _mm512_loadu_si512(mask.as_ptr().add(i) as *const _);
-            m &= _mm512_test_epi8_mask(mv, mv);
-        }
-        bits[w] = m;
-        w += 1;
-        i += 64;
-    }
-    i
-}
-
-/// Ors a 16-bit mask into `bits` at bit `at`.
-#[inline]
-pub(super) fn or16(bits: &mut [u64], at: usize, m: u16) {
-    let (w, s) = (at / 64, at % 64);
-    bits[w] |= (m as u64) << s;
-    if s > 48 {
-        bits[w + 1] |= (m as u64) >> (64 - s);
-    }
+    crate::kernels::crop::mark_valid_on(simd, f.depth, f.mask, range, bits)
 }
 
 /// [`mark_depth_split`] for pixels `range` (starting on a word boundary; `bits` starts at its
-/// first pixel), row by row on the widest vectors the CPU has (`simd`; false: the portable
-/// loop, for tests), the rest pixel by pixel.
+/// first pixel), row by row at level `simd` (`kernels::crop::mark_depth_row`).
 pub(super) fn mark_depth(
     f: &DepthFrame,
     p: &Projector,
     range: std::ops::Range<usize>,
     b: &[f32; 6],
     bits: &mut [u64],
-    simd: bool,
+    simd: Simd,
 ) -> Result<usize, usize> {
     debug_assert!(range.start.is_multiple_of(64));
     let base = range.start;
     let w = p.width;
     let mut valid = 0;
     let mut i = range.start;
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = simd && std::is_x86_feature_detected!("avx512f");
     while i < range.end {
         let (v, u0) = (i / w, i % w);
         let row = i - u0;
         let u1 = w.min(u0 + (range.end - i));
-        let yf = p.row(v);
-        let mut u = u0;
-        #[cfg(target_arch = "x86_64")]
-        {
-            if avx512 {
-                // SAFETY: the CPU has the feature; pixels row+u0..row+u1 are in the frame.
-                (u, valid) = unsafe { mark_depth_avx512(f, p, row, u0, u1, yf, b, bits, base) }
-                    .map(|(u, c)| (u, valid + c))?;
-            }
-        }
-        for u in u..u1 {
-            let k = row + u;
-            if !f.valid(k) {
-                continue;
-            }
-            valid += 1;
-            let q = p.point(u, yf, f.depth[k]);
-            if !finite(&q) {
-                return Err(k);
-            }
-            bits[(k - base) / 64] |= (keep(&q, b) as u64) << ((k - base) % 64);
-        }
+        let px = DepthRow {
+            depth: &f.depth[row..row + u1],
+            mask: f.mask.map(|m| &m[row..row + u1]),
+            cx: p.cx,
+            yf: p.row(v),
+            ifx: p.ifx,
+            inv_s: p.inv_s,
+        };
+        valid += crate::kernels::crop::mark_depth_row_on(simd, &px, u0..u1, b, bits, i - base)
+            .map_err(|u| row + u)?;
         i = row + u1;
     }
     Ok(valid)
-}
-
-/// Pixels `row + u0 .. row + u1` of [`mark_depth`] on AVX-512, 16 at a time: the points of
-/// [`depth_row_avx512`] (same arithmetic), the finiteness check and the comparisons of
-/// [`mark_avx512`]. Returns (the first pixel it did not handle, valid pixels seen), or `Err`
-/// of the first pixel whose point is not finite.
-///
-/// # Safety
-/// The CPU has AVX-512F; the pixels lie in the (valid) frame and `bits` covers them from `base`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn mark_depth_avx512(
-    f: &DepthFrame,
-    p: &Projector,
-    row: usize,
-    u0: usize,
-    u1: usize,
-    yf: f32,
-    b: &[f32; 6],
-    bits: &mut [u64],
-    base: usize,
-) -> Result<(usize, usize), usize> {
-    use std::arch::x86_64::*;
-    let (vcx, vyf, vifx, vs) = (
-        _mm512_set1_ps(p.cx),
-        _mm512_set1_ps(yf),
-        _mm512_set1_ps(p.ifx),
-        _mm512_set1_ps(p.inv_s),
-    );
-    let lanes = _mm512_setr_ps(
-        0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
-    );
-    let exp = _mm512_set1_epi32(0x7f80_0000);
-    let bv = b.map(|v| _mm512_set1_ps(v));
-    let zero = _mm512_setzero_ps();
-    let (dp, mp) = (
-        f.depth.as_ptr().add(row),
-        f.mask.map(|m| m.as_ptr().add(row)),
-    );
-    let mut valid = 0;
-    let mut u = u0;
-    while u + 16 <= u1 {
-        let d = _mm512_cvtepu16_epi32(_mm256_loadu_si256(dp.add(u) as *const _));
-        let mut m = _mm512_test_epi32_mask(d, d);
-        if let Some(mp) = mp {
-            let mv = _mm512_cvtepu8_epi32(_mm_loadu_si128(mp.add(u) as *const _));
-            m &= _mm512_test_epi32_mask(mv, mv);
-        }
-        if m != 0 {
-            valid += m.count_ones() as usize;
-            let z = _mm512_mul_ps(_mm512_cvtepi32_ps(d), vs);
-            let uf = _mm512_add_ps(_mm512_set1_ps(u as f32), lanes);
-            let x = _mm512_mul_ps(_mm512_mul_ps(_mm512_sub_ps(uf, vcx), z), vifx);
-            let y = _mm512_mul_ps(vyf, z);
-            let bad = |v: __m512| {
-                let e = _mm512_and_si512(_mm512_castps_si512(v), exp);
-                _mm512_mask_cmpeq_epi32_mask(m, e, exp)
-            };
-            let bad = bad(x) | bad(y) | bad(z);
-            if bad != 0 {
-                return Err(row + u + bad.trailing_zeros() as usize);
-            }
-            let r2 = _mm512_add_ps(
-                _mm512_add_ps(_mm512_mul_ps(x, x), _mm512_mul_ps(y, y)),
-                _mm512_mul_ps(z, z),
-            );
-            m &= _mm512_cmp_ps_mask::<_CMP_GT_OQ>(r2, zero);
-            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, bv[0])
-                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(x, bv[1]);
-            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, bv[2])
-                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, bv[3]);
-            m &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, bv[4])
-                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, bv[5]);
-            or16(bits, row + u - base, m);
-        }
-        u += 16;
-    }
-    Ok((u, valid))
-}
-
-/// [`mark`] for stride 1 on AVX-512: 16 points (three vectors) at a time, deinterleaved by
-/// two permutes per axis; the same comparisons and the same `x·x + y·y + z·z` (no FMA).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn mark_avx512(cloud: &[[f32; 3]], b: &[f32; 6], bits: &mut [u64]) -> Result<(), usize> {
-    use std::arch::x86_64::*;
-    let full = cloud.len() / 16 * 16;
-    let f = cloud.as_ptr() as *const f32;
-    // Axis a of point j is float 3j + a: the first permute takes what lies in the first two
-    // vectors (indices < 32), the second fills the rest from the third vector.
-    let idx = |a: i32| -> (__m512i, __m512i, u16) {
-        let mut i1 = [0i32; 16];
-        let mut i2 = [0i32; 16];
-        let mut from_third = 0u16;
-        for j in 0..16 {
-            let g = 3 * j as i32 + a;
-            if g < 32 {
-                i1[j] = g;
-                i2[j] = j as i32;
-            } else {
-                i2[j] = 16 + (g - 32);
-                from_third |= 1 << j;
-            }
-        }
-        (
-            _mm512_loadu_si512(i1.as_ptr() as *const _),
-            _mm512_loadu_si512(i2.as_ptr() as *const _),
-            from_third,
-        )
-    };
-    let (x1, x2, _) = idx(0);
-    let (y1, y2, _) = idx(1);
-    let (z1, z2, _) = idx(2);
-    let exp = _mm512_set1_epi32(0x7f80_0000);
-    let bv = b.map(|v| _mm512_set1_ps(v));
-    let zero = _mm512_setzero_ps();
-    let mut k = 0;
-    while k < full {
-        let a0 = _mm512_loadu_ps(f.add(3 * k));
-        let a1 = _mm512_loadu_ps(f.add(3 * k + 16));
-        let a2 = _mm512_loadu_ps(f.add(3 * k + 32));
-        // Not finite: all exponent bits set.
-        let bad = |v: __m512| {
-            let e = _mm512_and_si512(_mm512_castps_si512(v), exp);
-            _mm512_cmpeq_epi32_mask(e, exp)
-        };
-        if (bad(a0) | bad(a1) | bad(a2)) != 0 {
-            let i = cloud[k..k + 16]
-                .iter()
-                .position(|p| !finite(p))
-                .unwrap_or(0);
-            return Err(k + i);
-        }
-        let x = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, x1, a1), x2, a2);
-        let y = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, y1, a1), y2, a2);
-        let z = _mm512_permutex2var_ps(_mm512_permutex2var_ps(a0, z1, a1), z2, a2);
-        let r2 = _mm512_add_ps(
-            _mm512_add_ps(_mm512_mul_ps(x, x), _mm512_mul_ps(y, y)),
-            _mm512_mul_ps(z, z),
-        );
-        let mut m = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(r2, zero);
-        m &=
-            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, bv[0]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(x, bv[1]);
-        m &=
-            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, bv[2]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, bv[3]);
-        m &=
-            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, bv[4]) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, bv[5]);
-        bits[k / 64] |= (m as u64) << (k % 64);
-        k += 16;
-    }
-    for (j, p) in cloud[full..].iter().enumerate() {
-        let k = full + j;
-        if !finite(p) {
-            return Err(k);
-        }
-        bits[k / 64] |= (keep(p, b) as u64) << (k % 64);
-    }
-    Ok(())
 }
 
 /// `SELECT_IN_BYTE[b + 256·r]`: position of the `r`-th set bit of byte `b` (8 if none).

@@ -455,7 +455,7 @@ mod tests {
 
     /// The crop of a depth frame from the image keeps, counts, finds and back-projects exactly
     /// what the crop of its cloud (`depth_to_points_into`) does, with and without a mask and a
-    /// box, on odd sizes, on both marking paths (AVX-512 or not), split over the pool or not.
+    /// box, on odd sizes, on every marking level the CPU has, split over the pool or not.
     #[test]
     fn depth_crop_matches_the_crop_of_its_cloud() {
         let k = Intrinsics {
@@ -505,7 +505,7 @@ mod tests {
                     let b6 = box_.unwrap_or(NO_WORKSPACE);
                     let words = (w * h).div_ceil(64);
                     let mut runs = Vec::new();
-                    for simd in [false, true] {
+                    for simd in crate::kernels::Simd::available() {
                         let mut bits = vec![0u64; words];
                         let c = mark_depth(&frame, &p, 0..w * h, &b6, &mut bits, simd);
                         runs.push((c, bits));

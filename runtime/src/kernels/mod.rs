@@ -1,6 +1,11 @@
-//! Matrix kernels. Weights are packed once at load time into a [`PackedMatrix`]; every layer of the
-//! backbone and the heads multiplies through it, so the kernel choice (portable, AVX2+FMA,
-//! AVX-VNNI, AVX-512/VNNI, AMX) is made in one place.
+//! Every SIMD body of the runtime, behind one start-up dispatch: the matrix kernels (GEMM) and
+//! the vector families of the geometry and the heads. Model and geometry code outside this
+//! folder calls plain functions from here and never tests a CPU feature itself, so a new
+//! instruction set touches only `kernels/`.
+//!
+//! **Matrix kernels.** Weights are packed once at load time into a [`PackedMatrix`]; every
+//! layer of the backbone and the heads multiplies through it, so the kernel choice (portable,
+//! AVX2+FMA, AVX-VNNI, AVX-512/VNNI, AMX) is made in one place.
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
@@ -16,18 +21,59 @@
 //! - Large products are split by rows over a persistent [`pool::ThreadPool`] ([`set_threads`]);
 //!   every row is computed the same way whatever the split, so results are bit-identical to one
 //!   thread. Nothing here allocates per call.
+//!
+//! **Vector families.** The other SIMD bodies run at the [`Simd`] level of the same
+//! [`default_path`] (`ECONGRASP_KERNEL=portable` runs every family portably; `avx2` and
+//! `avx-vnni` at AVX2; `avx512` and `amx` at AVX-512), read per call as a cached enum. One
+//! module per family, each with its AVX-512, AVX2 and portable bodies where they exist (a
+//! family without a body for a level runs its portable one there; [`kernel_paths`] says which
+//! body each family runs); every body gives the portable one's bits (`family_tests`):
+//!
+//! | module | family | bodies |
+//! |---|---|---|
+//! | [`rows`] | `bias_relu`: bias and ReLU after a convolution | one source on every level |
+//! | [`rows`] | `residual`, `concat`: a BasicBlock's join, the column copy of a concatenation | AVX-512, portable |
+//! | [`norm`] | `layer_norm` | one source on every level |
+//! | [`attention`] | `attention`: scores, softmax, context of the heads' attention | zmm, 2×ymm, array |
+//! | [`grouping`] | `grouping`: layer 0 of the grouping MLP | one source on every level |
+//! | [`voxel`] | `voxel`: voxel coordinates and their box | AVX-512, portable |
+//! | [`kernel_map`] | `kernel_map`: the grid search of the kernel maps | AVX-512, portable |
+//! | [`fps`] | `fps`: furthest point sampling's update and pick | AVX-512, AVX2, portable |
+//! | [`cylinder`] | `cylinder`: the cylinder query | AVX-512, portable |
+//! | [`project`] | `project`: depth back-projection | AVX-512, portable |
+//! | [`crop`] | `crop`: the workspace crop of a cloud or depth frame | AVX-512 (BW), portable |
+//! | [`probe`] | `probe`: the bench's host probe | one source on every level |
+//!
+//! "One source on every level" is `widest_vectors!` (`simd.rs`): plain Rust compiled once per level
+//! with `target_feature`. A NEON body is a new [`Simd`] variant in `simd.rs` and a body in the
+//! family's module.
 
+#[macro_use]
+mod simd;
 #[cfg(target_arch = "x86_64")]
 mod amx;
+pub mod attention;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+pub mod crop;
+pub mod cylinder;
 mod driver;
+pub mod fps;
+pub mod grouping;
 pub mod int8;
+pub mod kernel_map;
+pub mod norm;
 mod pack;
 pub mod pool;
 pub mod portable;
+pub mod probe;
+pub mod project;
+pub mod rows;
+pub mod voxel;
+
+pub use simd::Simd;
 
 use driver::{F32Kernel, I8Kernel, Operands, QuantRows};
 use pack::{AlignedBuf, PackedI8};
@@ -162,6 +208,7 @@ struct CpuFeatures {
     avx2_fma: bool,
     avx512f: bool,
     avx512vnni: bool,
+    avx512bw: bool,
     avxvnni: bool,
 }
 
@@ -177,6 +224,8 @@ fn cpu() -> CpuFeatures {
                     && is_x86_feature_detected!("avx512bw")
                     && is_x86_feature_detected!("avx512vl")
                     && is_x86_feature_detected!("avx512vnni"),
+                avx512bw: is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bw"),
                 avxvnni: is_x86_feature_detected!("avxvnni"),
             }
         }
@@ -244,6 +293,93 @@ pub(crate) const PAR_MIN_VALUES: usize = 1 << 18;
 /// `"portable"`.
 pub fn active_path() -> &'static str {
     default_path().describe()
+}
+
+/// Families of [`kernel_paths`], in its order.
+pub const KERNEL_FAMILIES: [&str; 15] = [
+    "gemm_f32",
+    "gemm_int8",
+    "bias_relu",
+    "residual",
+    "concat",
+    "layer_norm",
+    "attention",
+    "grouping",
+    "voxel",
+    "kernel_map",
+    "fps",
+    "cylinder",
+    "project",
+    "crop",
+    "probe",
+];
+
+/// Which body each kernel family runs in this process (`ECONGRASP_KERNEL` and the CPU), as
+/// `(family, body)` in [`KERNEL_FAMILIES`] order: `gemm_f32` `"avx512"`, `"avx2-fma"` or
+/// `"portable"`; `gemm_int8` `"amx"`, `"avx512-vnni"`, `"avx-vnni"`, `"avx2"` or
+/// `"portable"`; the vector families `"avx512"`, `"avx2"` or `"portable"` (`crop`:
+/// `"avx512bw"` where its depth marking has AVX-512BW). No allocation.
+pub fn kernel_paths() -> [(&'static str, &'static str); 15] {
+    kernel_paths_at(default_path())
+}
+
+/// [`kernel_paths`] for GEMM path `path` (and its [`Simd`] level).
+pub fn kernel_paths_at(path: Path) -> [(&'static str, &'static str); 15] {
+    let s = Simd::of(path);
+    let gemm_f32 = match path {
+        Path::Portable => "portable",
+        Path::Avx2 | Path::AvxVnni => "avx2-fma",
+        Path::Avx512 | Path::Amx => "avx512",
+    };
+    let gemm_int8 = match path.int8_kernel() {
+        Int8Kernel::Portable => "portable",
+        Int8Kernel::Avx2 => "avx2",
+        Int8Kernel::AvxVnni => "avx-vnni",
+        Int8Kernel::Avx512Vnni => "avx512-vnni",
+        Int8Kernel::Amx => "amx",
+    };
+    let bodies = [
+        gemm_f32,
+        gemm_int8,
+        rows::bias_relu_path(s),
+        rows::avx512_or_portable(s),
+        rows::avx512_or_portable(s),
+        norm::path(s),
+        attention::path(s),
+        grouping::path(s),
+        voxel::path(s),
+        kernel_map::path(s),
+        fps::path(s),
+        cylinder::path(s),
+        project::path(s),
+        crop::path(s),
+        probe::path(s),
+    ];
+    std::array::from_fn(|i| (KERNEL_FAMILIES[i], bodies[i]))
+}
+
+/// Whether this CPU runs a body named in [`kernel_paths`].
+pub fn body_supported(body: &str) -> bool {
+    match body {
+        "portable" => true,
+        "avx2" => Simd::Avx2.supported(),
+        "avx2-fma" => Path::Avx2.supported(),
+        "avx-vnni" => cpu().avx2_fma && cpu().avxvnni,
+        "avx512" => Simd::Avx512.supported(),
+        "avx512bw" => Simd::Avx512.supported() && cpu().avx512bw,
+        "avx512-vnni" => Simd::Avx512.supported() && cpu().avx512vnni,
+        "amx" => Path::Amx.supported(),
+        _ => false,
+    }
+}
+
+/// [`kernel_paths`] as one line: `gemm_f32 avx512, gemm_int8 avx512-vnni, …`.
+pub fn kernel_paths_line() -> String {
+    kernel_paths()
+        .iter()
+        .map(|(f, b)| format!("{f} {b}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Floating-point operations of one `[m, k] · [k, n]` product (a multiply-add counts 2).
@@ -998,5 +1134,7 @@ fn check_idx(idx: &[u32], len: usize, width: usize, what: &str) -> Option<u32> {
     m
 }
 
+#[cfg(test)]
+mod family_tests;
 #[cfg(test)]
 mod tests;

@@ -201,6 +201,15 @@ impl Frame {
     }
 }
 
+/// Which body each kernel family runs (`kernels::kernel_paths`), as a JSON object.
+fn kernel_paths_json() -> serde_json::Value {
+    let m: serde_json::Map<String, serde_json::Value> = kernels::kernel_paths()
+        .iter()
+        .map(|&(f, b)| (f.to_string(), json!(b)))
+        .collect();
+    serde_json::Value::Object(m)
+}
+
 fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
@@ -425,6 +434,7 @@ pub fn run(a: Args) -> Result<()> {
             "warmup": a.warmup,
             "threads": kernels::threads(),
             "kernel_path": kernels::active_path(),
+            "kernel_paths": kernel_paths_json(),
             "cpu": cpu_model(),
             "loadavg": loadavg(),
             "options": {"all_seeds": a.detect.all_seeds, "nms": a.detect.nms, "collision": a.detect.collision, "top": a.detect.top},
@@ -475,6 +485,7 @@ pub fn run(a: Args) -> Result<()> {
             l[0], l[1], l[2]
         ))
     );
+    println!("paths     {}", kernels::kernel_paths_line());
     println!(
         "frame     {} points → {} sampled, {} voxels, {} graspable points, {} / {} seeds{}, {} grasps",
         stats.input_points,
@@ -556,6 +567,7 @@ fn compare(a: &Args, model: &Model, cloud: Vec<[f32; 3]>, source: &str) -> Resul
             "source_quantization": model.quantization().as_str(),
             "input": source,
             "kernel_path": kernels::active_path(),
+            "kernel_paths": kernel_paths_json(),
             "report": r,
         });
         println!("{v}");
@@ -647,6 +659,7 @@ fn dump_backbone(
         "frames": a.frames,
         "threads": kernels::threads(),
         "kernel_path": kernels::active_path(),
+        "kernel_paths": kernel_paths_json(),
         "cpu": cpu_model(),
         "loadavg": loadavg(),
         "backbone_ms": run.total_ms,
