@@ -36,6 +36,27 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((p / 100.0 * n as f64).ceil() as usize).clamp(1, n) - 1]
 }
 
+/// The process's resident set (VmRSS) in bytes, read without touching the heap (a stack buffer),
+/// so that a soak run can sample it between frames without disturbing the allocation count.
+/// `None` where `/proc` is not there.
+pub fn resident_bytes() -> Option<u64> {
+    use std::io::Read;
+    let mut buf = [0u8; 4096];
+    let mut f = std::fs::File::open("/proc/self/status").ok()?;
+    let mut n = 0;
+    while n < buf.len() {
+        match f.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(_) => return None,
+        }
+    }
+    let text = std::str::from_utf8(&buf[..n]).ok()?;
+    let line = text.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 impl Summary {
     /// Nearest-rank percentiles; sorts `samples` in place. Empty input gives zeros.
     pub fn of(samples: &mut [f64]) -> Summary {

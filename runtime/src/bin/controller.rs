@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use econgrasp_runtime::grasp::Grasp;
+use econgrasp_runtime::grasp::{Grasp, GRASP_LEN};
 use econgrasp_runtime::ipc::{self, GraspFrame, Wake};
 use econgrasp_runtime::{bench, output};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -45,6 +45,11 @@ struct Args {
     /// Give up (exit code 3) when nothing arrives for this many seconds with --once or --frames.
     #[arg(long, default_value_t = 30.0)]
     give_up: f64,
+    /// Append one JSON line per received frame to FILE (receipt time, sequence numbers, ages,
+    /// the runtime's skipped and rejected counts) for soak runs; on exit (SIGINT/SIGTERM too)
+    /// print the latency statistics as with --frames.
+    #[arg(long, value_name = "FILE")]
+    log: Option<PathBuf>,
     #[command(flatten)]
     wake: ipc::WakeFlags,
 }
@@ -135,6 +140,17 @@ fn frame_json(
     })
 }
 
+/// FNV-1a over the grasps' bits: equal grasps give equal hashes, so a log shows whether every
+/// answer to the same camera frame (across restarts too) was the same.
+fn grasps_hash(rows: &[[f32; GRASP_LEN]]) -> u64 {
+    rows.iter()
+        .flatten()
+        .flat_map(|v| v.to_bits().to_le_bytes())
+        .fold(0xcbf2_9ce4_8422_2325, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+        })
+}
+
 fn main() {
     if let Err(e) = run(Args::parse()) {
         eprintln!("error: {e:#}");
@@ -159,6 +175,15 @@ fn run(a: Args) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("listener: {e:?}"))?;
     let timeout = Duration::from_secs_f64(a.timeout);
     let limit = if a.once { Some(1) } else { a.frames };
+    // Latency statistics at the end: with --frames, or for a --log soak run.
+    let keep_stats = !a.once && (limit.is_some() || a.log.is_some());
+    let mut log = match &a.log {
+        // Line-buffered: a killed controller (the crash soak) loses at most the line in flight.
+        Some(p) => Some(std::io::LineWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
     let mut ipc_us = Vec::with_capacity(limit.unwrap_or(0));
     let mut e2e_ms = Vec::with_capacity(limit.unwrap_or(0));
     let mut received = 0usize;
@@ -208,15 +233,30 @@ fn run(a: Args) -> Result<()> {
             }
             let ipc_lat = now.saturating_sub(f.publish_stamp_ns) as f64 * 1e-3;
             let age_ms = now.saturating_sub(f.source_stamp_ns) as f64 * 1e-6;
-            if limit.is_some() && !a.once {
+            if keep_stats {
                 ipc_us.push(ipc_lat);
                 e2e_ms.push(age_ms);
+            }
+            if let Some(w) = log.as_mut() {
+                use std::io::Write;
+                writeln!(
+                    w,
+                    "{}",
+                    serde_json::json!({
+                        "t_ns": now, "seq": f.seq, "source_seq": f.source_seq,
+                        "end_to_end_ms": age_ms, "ipc_us": ipc_lat,
+                        "compute_ms": f.compute_ns as f64 * 1e-6, "grasps": f.count,
+                        "skipped": f.skipped, "rejected": f.rejected,
+                        "grasps_hash": format!("{:016x}", grasps_hash(&f.grasps[..f.count as usize])),
+                    })
+                )
+                .context("writing the log")?;
             }
             // Grasps arrive best first.
             let best =
                 (f.count > 0).then(|| command(&base_from_camera, &Grasp::from_array(&f.grasps[0])));
             let stale = age_ms > a.max_age_ms;
-            if a.once || limit.is_none() {
+            if a.once || (limit.is_none() && log.is_none()) {
                 if a.json {
                     println!("{}", frame_json(f, best.as_ref(), age_ms, stale));
                 } else if stale {
@@ -257,7 +297,11 @@ fn run(a: Args) -> Result<()> {
         }
     }
 
-    if !a.once && limit.is_some() {
+    if let Some(mut w) = log {
+        use std::io::Write;
+        w.flush().context("writing the log")?;
+    }
+    if keep_stats {
         ipc_us.sort_by(f64::total_cmp);
         e2e_ms.sort_by(f64::total_cmp);
         let stats = serde_json::json!({

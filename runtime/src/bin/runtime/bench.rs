@@ -65,9 +65,18 @@ pub struct Args {
     pub input: Option<PathBuf>,
     #[command(flatten)]
     pub depth: DepthFlags,
-    /// Measured frames.
+    /// Measured frames (with --seconds: the most measured).
     #[arg(long, default_value_t = 20)]
     pub frames: usize,
+    /// Soak: measure until this many seconds have passed (or --frames frames, whichever comes
+    /// first), e.g. `--seconds 600 --frames 100000 --rss-every 100`.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Sample the resident set (VmRSS) every N measured frames (`rss_samples` in the JSON: frame,
+    /// seconds since the first measured frame, bytes). The sample buffers are touched before
+    /// the first frame, so any growth is the engine's, not the bench's own records.
+    #[arg(long, value_name = "N")]
+    pub rss_every: Option<usize>,
     /// Unmeasured frames first (allocations are counted after these).
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
@@ -252,11 +261,38 @@ struct Record {
     /// `--host-probe`: the probe's vector and scalar times before each frame, in frame order.
     probe: Vec<f64>,
     probe_scalar: Vec<f64>,
+    /// `--rss-every`: (measured frame, seconds since the first, resident bytes).
+    rss: Vec<(usize, f64, u64)>,
+}
+
+impl Record {
+    /// Writes every preallocated buffer once (and empties it again), so that its pages are
+    /// resident before the first frame and do not show up as growth in a soak.
+    fn touch(&mut self) {
+        let all = self.stages.iter_mut().chain([
+            &mut self.wall,
+            &mut self.cpu,
+            &mut self.probe,
+            &mut self.probe_scalar,
+        ]);
+        for v in all {
+            v.resize(v.capacity(), 0.0);
+            v.clear();
+        }
+        self.rss.resize(self.rss.capacity(), (0, 0.0, 0));
+        self.rss.clear();
+    }
 }
 
 pub fn run(a: Args) -> Result<()> {
     if a.frames == 0 {
         bail!("--frames must be at least 1");
+    }
+    if a.seconds.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+        bail!("--seconds must be finite and > 0");
+    }
+    if a.rss_every == Some(0) {
+        bail!("--rss-every must be at least 1");
     }
     if let Some(t) = a.threads {
         if t == 0 {
@@ -316,7 +352,11 @@ pub fn run(a: Args) -> Result<()> {
         cpu: Vec::with_capacity(a.frames),
         probe: Vec::with_capacity(if a.host_probe { a.frames } else { 0 }),
         probe_scalar: Vec::with_capacity(if a.host_probe { a.frames } else { 0 }),
+        rss: Vec::with_capacity(a.rss_every.map_or(0, |n| a.frames / n + 1)),
     };
+    if a.rss_every.is_some() {
+        rec.touch();
+    }
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
 
     let mut one = |engine: &mut Engine, record: Option<&mut Record>| -> Result<()> {
@@ -377,7 +417,21 @@ pub fn run(a: Args) -> Result<()> {
     }
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
-    for _ in 0..a.frames {
+    let start = Instant::now();
+    for i in 0..a.frames {
+        if a.seconds
+            .is_some_and(|s| start.elapsed().as_secs_f64() >= s)
+        {
+            break;
+        }
+        if a.rss_every.is_some_and(|n| i % n == 0) {
+            // Not counted: reading /proc is the bench's, not the engine's (it allocates nothing
+            // anyway, see `resident_bytes`).
+            COUNTING.store(false, Ordering::SeqCst);
+            let t = start.elapsed().as_secs_f64();
+            rec.rss.push((i, t, bench::resident_bytes().unwrap_or(0)));
+            COUNTING.store(true, Ordering::SeqCst);
+        }
         if a.host_probe {
             let p = bench::host_probe();
             rec.probe.push(p.vector_ms);
@@ -387,6 +441,16 @@ pub fn run(a: Args) -> Result<()> {
     }
     COUNTING.store(false, Ordering::SeqCst);
     let n_alloc = allocs();
+    let measured = rec.wall.len();
+    let soak_s = start.elapsed().as_secs_f64();
+    // Growth of the resident set from the first sample (after warm-up) to the largest later one.
+    let rss_growth = rec
+        .rss
+        .iter()
+        .map(|s| s.2)
+        .max()
+        .zip(rec.rss.first())
+        .map(|(max, first)| max.saturating_sub(first.2));
 
     let stats = engine.stats();
     let flops = bench::frame_flops(&engine);
@@ -406,7 +470,7 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         0.0
     };
-    let per_frame = n_alloc as f64 / a.frames as f64;
+    let per_frame = n_alloc as f64 / measured as f64;
     let probe = a.host_probe.then(|| Summary::of(&mut rec.probe.clone()));
     let probe_scalar = a
         .host_probe
@@ -430,8 +494,9 @@ pub fn run(a: Args) -> Result<()> {
             "quantization": model.quantization().as_str(),
             "model_bytes": model_bytes,
             "input": source,
-            "frames": a.frames,
+            "frames": measured,
             "warmup": a.warmup,
+            "measured_seconds": soak_s,
             "threads": kernels::threads(),
             "kernel_path": kernels::active_path(),
             "kernel_paths": kernel_paths_json(),
@@ -456,6 +521,8 @@ pub fn run(a: Args) -> Result<()> {
             "allocations_total": n_alloc,
             "allocations_per_frame": per_frame,
             "peak_rss_bytes": rss,
+            "rss_samples": rec.rss,
+            "rss_growth_bytes": rss_growth,
             "locked_mappings_bytes": econgrasp_runtime::memory_lock::locked_bytes(),
             "rss_limit_bytes": rss_limit,
             "rss_within_limit": rss <= rss_limit,
@@ -498,8 +565,8 @@ pub fn run(a: Args) -> Result<()> {
         stats.grasps
     );
     println!(
-        "frames    {} measured after {} warm-up\n",
-        a.frames, a.warmup
+        "frames    {measured} measured in {soak_s:.1} s after {} warm-up\n",
+        a.warmup
     );
     println!(
         "{:<28} {:>9} {:>9} {:>9}",
@@ -513,11 +580,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     println!();
     // Nearest-rank p99 of fewer than 100 frames is the slowest frame.
-    let p99_note = if a.frames < 100 {
-        format!(
-            " (p99 of {} frames is the slowest; --frames 100 or more for a p99)",
-            a.frames
-        )
+    let p99_note = if measured < 100 {
+        format!(" (p99 of {measured} frames is the slowest; --frames 100 or more for a p99)")
     } else {
         String::new()
     };
@@ -541,16 +605,24 @@ pub fn run(a: Args) -> Result<()> {
             slow.next_to_slow_scalar_probe
         );
     }
-    println!(
-        "allocations / frame  {per_frame} ({n_alloc} in {} frames)",
-        a.frames
-    );
+    println!("allocations / frame  {per_frame} ({n_alloc} in {measured} frames)");
     println!(
         "peak RSS             {:.1} MB (limit 2 × model + 64 MB = {:.1} MB: {})",
         rss as f64 / 1e6,
         rss_limit as f64 / 1e6,
         if rss <= rss_limit { "ok" } else { "over" }
     );
+    if let (Some(g), Some(first), Some(last)) = (rss_growth, rec.rss.first(), rec.rss.last()) {
+        println!(
+            "resident set         {:.1} MB after warm-up, {:.1} MB at the end ({} samples over {:.0} s), \
+             largest growth {:.2} MB",
+            first.2 as f64 / 1e6,
+            last.2 as f64 / 1e6,
+            rec.rss.len(),
+            last.1,
+            g as f64 / 1e6
+        );
+    }
     if a.lock_memory {
         println!("memory locked        yes (mlockall: each page stays in RAM once touched)");
     }
