@@ -7,9 +7,9 @@ use crate::gripper;
 use std::io::Write;
 use std::path::Path;
 
-/// `.npy` v1.0 bytes of a C-order array of `shape` whose elements are numpy type `descr`
-/// (e.g. `<f4`) and whose little-endian bytes are `data`.
-pub fn npy_bytes(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
+/// The `.npy` v1.0 preamble and header of a C-order array of `shape` whose elements are numpy
+/// type `descr` (e.g. `<f4`): the one writer of the format (the exporter's too).
+pub fn npy_header(descr: &str, shape: &[usize]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_s = if dims.len() == 1 {
         format!("({},)", dims[0])
@@ -22,10 +22,17 @@ pub fn npy_bytes(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
         h.push(' ');
     }
     h.push('\n');
-    let mut v = Vec::with_capacity(10 + h.len() + data.len());
+    let mut v = Vec::with_capacity(10 + h.len());
     v.extend_from_slice(b"\x93NUMPY\x01\x00");
     v.extend_from_slice(&(h.len() as u16).to_le_bytes());
     v.extend_from_slice(h.as_bytes());
+    v
+}
+
+/// `.npy` v1.0 bytes of a C-order array of `shape` whose elements are numpy type `descr`
+/// (e.g. `<f4`) and whose little-endian bytes are `data`.
+pub fn npy_bytes(descr: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
+    let mut v = npy_header(descr, shape);
     v.extend_from_slice(data);
     v
 }

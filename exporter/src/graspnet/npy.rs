@@ -184,54 +184,25 @@ impl NpyArray {
 
 /// Reads and parses the magic and header of a `.npy` stream.
 pub fn read_header<R: Read>(r: &mut R) -> Result<Header> {
-    let mut magic = [0u8; 8];
-    r.read_exact(&mut magic).context("npy: short file")?;
-    ensure!(&magic[..6] == b"\x93NUMPY", "npy: bad magic");
-    let len = match magic[6] {
-        1 => {
-            let mut b = [0u8; 2];
-            r.read_exact(&mut b)?;
-            u16::from_le_bytes(b) as usize
-        }
-        2 | 3 => {
-            let mut b = [0u8; 4];
-            r.read_exact(&mut b)?;
-            u32::from_le_bytes(b) as usize
-        }
-        v => bail!("npy: unsupported format version {v}"),
-    };
-    let mut text = vec![0u8; len];
-    r.read_exact(&mut text).context("npy: short header")?;
-    let text = String::from_utf8_lossy(&text);
-    parse_header(&text)
+    // Magic, version and a 2-byte (version 1) or 4-byte (versions 2 and 3) header length.
+    let mut pre = [0u8; 12];
+    r.read_exact(&mut pre[..10]).context("npy: short file")?;
+    let n = if pre[6] >= 2 { 12 } else { 10 };
+    r.read_exact(&mut pre[10..n]).context("npy: short file")?;
+    let (_, len) = econgrasp_runtime::input::npy_preamble(&pre[..n])
+        .map_err(|e| anyhow::anyhow!("npy: {e}"))?;
+    // Read what is there, up to the length the file claims (never allocate that up front).
+    let mut text = Vec::new();
+    r.take(len as u64).read_to_end(&mut text)?;
+    ensure!(text.len() == len, "npy: short header");
+    parse_header(&String::from_utf8_lossy(&text))
 }
 
-fn dict_value<'a>(text: &'a str, key: &str) -> Result<&'a str> {
-    let pat1 = format!("'{key}'");
-    let pat2 = format!("\"{key}\"");
-    let pos = text
-        .find(&pat1)
-        .or_else(|| text.find(&pat2))
-        .with_context(|| format!("npy: header lacks '{key}': {text}"))?;
-    let rest = &text[pos + pat1.len()..];
-    let colon = rest.find(':').context("npy: malformed header")?;
-    Ok(rest[colon + 1..].trim_start())
-}
-
+/// The header text through the runtime's one parser of the format; only the dtypes above.
 fn parse_header(text: &str) -> Result<Header> {
-    let d = dict_value(text, "descr")?;
-    let q = d.chars().next().context("npy: empty descr")?;
-    ensure!(q == '\'' || q == '"', "npy: unsupported descr {d}");
-    let end = d[1..].find(q).context("npy: malformed descr")?;
-    let descr = &d[1..1 + end];
-    // The byte-order mark is one character; `descr` can hold any text (split at a char).
-    let (order, code) = descr.split_at(descr.chars().next().map_or(0, char::len_utf8));
-    let (big_endian, code) = match order {
-        "<" | "=" | "|" => (false, code),
-        ">" => (true, code),
-        _ => (false, descr),
-    };
-    let kind = match code {
+    let h = econgrasp_runtime::input::parse_npy_header(text)
+        .map_err(|e| anyhow::anyhow!("npy: {e}: {text}"))?;
+    let kind = match h.dtype.as_str() {
         "f4" => Kind::F32,
         "f8" => Kind::F64,
         "u1" => Kind::U8,
@@ -239,38 +210,17 @@ fn parse_header(text: &str) -> Result<Header> {
         "i4" => Kind::I32,
         "i8" => Kind::I64,
         "b1" | "?" => Kind::Bool,
-        _ => bail!("npy: unsupported dtype {descr}"),
+        _ => bail!("npy: unsupported dtype {}", h.descr),
     };
-    let f = dict_value(text, "fortran_order")?;
-    let fortran_order = if f.starts_with("True") {
-        true
-    } else if f.starts_with("False") {
-        false
-    } else {
-        bail!("npy: malformed fortran_order")
-    };
-    let s = dict_value(text, "shape")?;
-    ensure!(s.starts_with('('), "npy: malformed shape");
-    let close = s.find(')').context("npy: malformed shape")?;
-    let mut shape = Vec::new();
-    for part in s[1..close].split(',') {
-        let part = part.trim().trim_end_matches('L');
-        if !part.is_empty() {
-            shape.push(
-                part.parse::<usize>()
-                    .with_context(|| format!("npy: bad dim {part}"))?,
-            );
-        }
-    }
-    shape
+    h.shape
         .iter()
         .try_fold(kind.size(), |a, &d| a.checked_mul(d))
-        .with_context(|| format!("npy: shape {shape:?} is too large"))?;
+        .with_context(|| format!("npy: shape {:?} is too large", h.shape))?;
     Ok(Header {
         kind,
-        big_endian,
-        fortran_order,
-        shape,
+        big_endian: h.big_endian,
+        fortran_order: h.fortran_order,
+        shape: h.shape,
     })
 }
 
@@ -416,30 +366,10 @@ pub fn write_npy<W: Write>(w: &mut W, a: &NpyArray) -> Result<()> {
         a.shape.iter().product::<usize>() == a.data.len(),
         "npy: shape and data disagree"
     );
-    let shape = match a.shape.len() {
-        0 => "()".to_string(),
-        1 => format!("({},)", a.shape[0]),
-        _ => format!(
-            "({})",
-            a.shape
-                .iter()
-                .map(|s| s.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    };
-    let mut header = format!(
-        "{{'descr': '{}', 'fortran_order': False, 'shape': {shape}, }}",
-        a.data.kind().descr()
-    );
-    let total = 10 + header.len() + 1;
-    let pad = (64 - total % 64) % 64;
-    header.extend(std::iter::repeat_n(' ', pad));
-    header.push('\n');
-    ensure!(header.len() <= u16::MAX as usize, "npy: header too long");
-    w.write_all(b"\x93NUMPY\x01\x00")?;
-    w.write_all(&(header.len() as u16).to_le_bytes())?;
-    w.write_all(header.as_bytes())?;
+    w.write_all(&econgrasp_runtime::output::npy_header(
+        a.data.kind().descr(),
+        &a.shape,
+    ))?;
     let mut raw = Vec::with_capacity(a.data.len() * a.data.kind().size());
     match &a.data {
         NpyData::F32(v) => v.iter().for_each(|x| raw.extend(x.to_le_bytes())),
