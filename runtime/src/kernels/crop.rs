@@ -101,6 +101,7 @@ pub fn mark_depth_row_on(
         "bits hold fewer than the columns"
     );
     let mut valid = 0;
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))] // set by the x86 bodies only
     let mut u = u0;
     #[cfg(target_arch = "x86_64")]
     {
@@ -160,6 +161,7 @@ pub fn mark_valid_on(
         bits.len() * 64 >= range.end - range.start,
         "bits hold fewer than the range"
     );
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))] // set by the x86 bodies only
     let mut i = range.start;
     #[cfg(target_arch = "x86_64")]
     {

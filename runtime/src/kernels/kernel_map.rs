@@ -44,6 +44,7 @@ pub unsafe fn search_on(
     out: *mut u32,
 ) {
     simd.check();
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))] // set by the x86 bodies only
     let mut first = rows.start;
     #[cfg(target_arch = "x86_64")]
     {

@@ -5,13 +5,13 @@
 //!
 //! **Matrix kernels.** Weights are packed once at load time into a [`PackedMatrix`]; every
 //! layer of the backbone and the heads multiplies through it, so the kernel choice (portable,
-//! AVX2+FMA, AVX-VNNI, AVX-512/VNNI, AMX) is made in one place.
+//! AVX2+FMA, AVX-VNNI, AVX-512/VNNI, AMX; NEON with `sdot` on aarch64) is made in one place.
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
 //!
 //! - The instruction set is detected once ([`default_path`], overridable with
-//!   `ECONGRASP_KERNEL=portable|avx2|avx-vnni|avx512|amx`); a matrix is packed for one [`Path`] and always runs
+//!   `ECONGRASP_KERNEL=portable|neon|avx2|avx-vnni|avx512|amx`); a matrix is packed for one [`Path`] and always runs
 //!   on it, so tests and benches can build the same weights for several paths side by side.
 //! - f32 matrices run the f32 micro-kernels; matrices built with [`PackedMatrix::from_i8`] run
 //!   the int8 kernels (per-row activation quantisation, see [`int8`]), never a dequantised copy.
@@ -24,7 +24,8 @@
 //!
 //! **Vector families.** The other SIMD bodies run at the [`Simd`] level of the same
 //! [`default_path`] (`ECONGRASP_KERNEL=portable` runs every family portably; `avx2` and
-//! `avx-vnni` at AVX2; `avx512` and `amx` at AVX-512), read per call as a cached enum. One
+//! `avx-vnni` at AVX2; `avx512` and `amx` at AVX-512; `neon` portably, the baseline of aarch64
+//! already being NEON), read per call as a cached enum. One
 //! module per family, each with its AVX-512, AVX2 and portable bodies where they exist (a
 //! family without a body for a level runs its portable one there; [`kernel_paths`] says which
 //! body each family runs); every body gives the portable one's bits (`family_tests`):
@@ -64,6 +65,8 @@ pub mod fps;
 pub mod grouping;
 pub mod int8;
 pub mod kernel_map;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod norm;
 mod pack;
 pub mod pool;
@@ -97,6 +100,9 @@ pub enum Weights {
 pub enum Path {
     /// Plain Rust, vectorised by the compiler for the build target (any CPU, ARM included).
     Portable,
+    /// aarch64 NEON: `fmla` (f32) and `sdot` (int8, FEAT_DotProd; widening `smull`/`sadalp`
+    /// on cores without it).
+    Neon,
     /// AVX2 + FMA (f32) and AVX2 `pmaddubsw` (int8).
     Avx2,
     /// AVX2 + FMA (f32) and AVX-VNNI `vpdpbusd` on ymm (int8): AVX2 CPUs from Alder Lake on.
@@ -108,9 +114,11 @@ pub enum Path {
 }
 
 impl Path {
-    /// All paths, slowest first.
-    pub const ALL: [Path; 5] = [
+    /// All paths, slowest first (a path the CPU lacks falls back to the best one before it,
+    /// so NEON, which no x86 CPU has, comes right after the portable one).
+    pub const ALL: [Path; 6] = [
         Path::Portable,
+        Path::Neon,
         Path::Avx2,
         Path::AvxVnni,
         Path::Avx512,
@@ -129,6 +137,7 @@ impl Path {
             Path::Avx512 => cpu().avx512f && cpu().avx2_fma,
             #[cfg(target_arch = "x86_64")]
             Path::Amx => Path::Avx512.supported() && cpu().avx512vnni && amx::available(),
+            Path::Neon => cpu().neon,
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -138,6 +147,7 @@ impl Path {
     pub fn name(self) -> &'static str {
         match self {
             Path::Portable => "portable",
+            Path::Neon => "neon",
             Path::Avx2 => "avx2",
             Path::AvxVnni => "avx-vnni",
             Path::Avx512 => "avx512",
@@ -145,10 +155,11 @@ impl Path {
         }
     }
 
-    /// Parses `portable`, `avx2`, `avx-vnni`, `avx512` or `amx` (case-insensitive).
+    /// Parses `portable`, `neon`, `avx2`, `avx-vnni`, `avx512` or `amx` (case-insensitive).
     pub fn parse(s: &str) -> Option<Path> {
         match s.trim().to_ascii_lowercase().as_str() {
             "portable" | "scalar" | "generic" => Some(Path::Portable),
+            "neon" | "neon-dotprod" | "aarch64" | "arm64" => Some(Path::Neon),
             "avx2" | "avx2-fma" => Some(Path::Avx2),
             "avx-vnni" | "avxvnni" | "avx2-vnni" => Some(Path::AvxVnni),
             "avx512" | "avx-512" | "avx512-vnni" | "avx512f" => Some(Path::Avx512),
@@ -161,6 +172,8 @@ impl Path {
     fn int8_kernel(self) -> Int8Kernel {
         match self {
             Path::Portable => Int8Kernel::Portable,
+            Path::Neon if cpu().dotprod => Int8Kernel::NeonDot,
+            Path::Neon => Int8Kernel::NeonWide,
             Path::Avx2 => Int8Kernel::Avx2,
             Path::AvxVnni => Int8Kernel::AvxVnni,
             Path::Avx512 if cpu().avx512vnni => Int8Kernel::Avx512Vnni,
@@ -172,9 +185,11 @@ impl Path {
 
     /// Descriptive name of the f32 and int8 kernels of this path on this CPU:
     /// `"avx512-amx"`, `"avx512-vnni"`, `"avx512"` (int8 on AVX2 or AVX-VNNI), `"avx2-vnni"`,
-    /// `"avx2-fma"` or `"portable"`.
+    /// `"avx2-fma"`, `"neon-dotprod"`, `"neon"` (int8 by widening multiplies) or `"portable"`.
     pub fn describe(self) -> &'static str {
         match (self, self.int8_kernel()) {
+            (Path::Neon, Int8Kernel::NeonDot) => "neon-dotprod",
+            (Path::Neon, _) => "neon",
             (Path::Amx, _) => "avx512-amx",
             (Path::Avx512, Int8Kernel::Avx512Vnni) => "avx512-vnni",
             (Path::Avx512, _) => "avx512",
@@ -197,6 +212,10 @@ impl Path {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Int8Kernel {
     Portable,
+    /// NEON `sdot` (FEAT_DotProd).
+    NeonDot,
+    /// NEON widening multiplies (`smull`/`smlal`, `sadalp`): any aarch64 core.
+    NeonWide,
     Avx2,
     AvxVnni,
     Avx512Vnni,
@@ -206,10 +225,14 @@ enum Int8Kernel {
 #[derive(Debug, Clone, Copy, Default)]
 struct CpuFeatures {
     avx2_fma: bool,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx512f: bool,
     avx512vnni: bool,
     avx512bw: bool,
     avxvnni: bool,
+    /// aarch64: Advanced SIMD (every aarch64 Linux CPU) and FEAT_DotProd.
+    neon: bool,
+    dotprod: bool,
 }
 
 fn cpu() -> CpuFeatures {
@@ -227,9 +250,19 @@ fn cpu() -> CpuFeatures {
                 avx512bw: is_x86_feature_detected!("avx512f")
                     && is_x86_feature_detected!("avx512bw"),
                 avxvnni: is_x86_feature_detected!("avxvnni"),
+                ..CpuFeatures::default()
             }
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        {
+            use std::arch::is_aarch64_feature_detected as has;
+            CpuFeatures {
+                neon: has!("neon"),
+                dotprod: has!("neon") && has!("dotprod"),
+                ..CpuFeatures::default()
+            }
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
         {
             CpuFeatures::default()
         }
@@ -237,7 +270,7 @@ fn cpu() -> CpuFeatures {
 }
 
 /// The path new matrices are packed for: the best this CPU supports, or `ECONGRASP_KERNEL`
-/// (`portable`, `avx2`, `avx-vnni`, `avx512`, `amx`) when set; a request the CPU cannot run falls back to the best
+/// (`portable`, `neon`, `avx2`, `avx-vnni`, `avx512`, `amx`) when set; a request the CPU cannot run falls back to the best
 /// supported path below it, with a warning on stderr. Decided once per process.
 pub fn default_path() -> Path {
     static PATH: OnceLock<Path> = OnceLock::new();
@@ -249,7 +282,7 @@ pub fn default_path() -> Path {
         match Path::parse(&req) {
             None => {
                 eprintln!(
-                    "ECONGRASP_KERNEL={req:?} is not portable|avx2|avx-vnni|avx512|amx; using {}",
+                    "ECONGRASP_KERNEL={req:?} is not portable|neon|avx2|avx-vnni|avx512|amx; using {}",
                     best.name()
                 );
                 best
@@ -315,9 +348,9 @@ pub const KERNEL_FAMILIES: [&str; 15] = [
 ];
 
 /// Which body each kernel family runs in this process (`ECONGRASP_KERNEL` and the CPU), as
-/// `(family, body)` in [`KERNEL_FAMILIES`] order: `gemm_f32` `"avx512"`, `"avx2-fma"` or
-/// `"portable"`; `gemm_int8` `"amx"`, `"avx512-vnni"`, `"avx-vnni"`, `"avx2"` or
-/// `"portable"`; the vector families `"avx512"`, `"avx2"` or `"portable"` (`crop`:
+/// `(family, body)` in [`KERNEL_FAMILIES`] order: `gemm_f32` `"avx512"`, `"avx2-fma"`,
+/// `"neon"` or `"portable"`; `gemm_int8` `"amx"`, `"avx512-vnni"`, `"avx-vnni"`, `"avx2"`,
+/// `"neon-dotprod"`, `"neon"` or `"portable"`; the vector families `"avx512"`, `"avx2"` or `"portable"` (`crop`:
 /// `"avx512bw"` where its depth marking has AVX-512BW). No allocation.
 pub fn kernel_paths() -> [(&'static str, &'static str); 15] {
     kernel_paths_at(default_path())
@@ -328,11 +361,14 @@ pub fn kernel_paths_at(path: Path) -> [(&'static str, &'static str); 15] {
     let s = Simd::of(path);
     let gemm_f32 = match path {
         Path::Portable => "portable",
+        Path::Neon => "neon",
         Path::Avx2 | Path::AvxVnni => "avx2-fma",
         Path::Avx512 | Path::Amx => "avx512",
     };
     let gemm_int8 = match path.int8_kernel() {
         Int8Kernel::Portable => "portable",
+        Int8Kernel::NeonDot => "neon-dotprod",
+        Int8Kernel::NeonWide => "neon",
         Int8Kernel::Avx2 => "avx2",
         Int8Kernel::AvxVnni => "avx-vnni",
         Int8Kernel::Avx512Vnni => "avx512-vnni",
@@ -362,6 +398,8 @@ pub fn kernel_paths_at(path: Path) -> [(&'static str, &'static str); 15] {
 pub fn body_supported(body: &str) -> bool {
     match body {
         "portable" => true,
+        "neon" => Path::Neon.supported(),
+        "neon-dotprod" => Path::Neon.supported() && cpu().dotprod,
         "avx2" => Simd::Avx2.supported(),
         "avx2-fma" => Path::Avx2.supported(),
         "avx-vnni" => cpu().avx2_fma && cpu().avxvnni,
@@ -479,6 +517,8 @@ fn f32_geometry(path: Path) -> (usize, usize, usize) {
     }
     match path {
         Path::Portable => g!(portable::PortableF32),
+        #[cfg(target_arch = "aarch64")]
+        Path::Neon => g!(neon::NeonF32),
         #[cfg(target_arch = "x86_64")]
         Path::Avx2 | Path::AvxVnni => g!(avx2::Avx2F32),
         #[cfg(target_arch = "x86_64")]
@@ -497,6 +537,10 @@ fn i8_geometry(k: Int8Kernel) -> (usize, usize, usize, usize) {
     }
     match k {
         Int8Kernel::Portable => g!(portable::PortableI8),
+        #[cfg(target_arch = "aarch64")]
+        Int8Kernel::NeonDot => g!(neon::NeonDotI8),
+        #[cfg(target_arch = "aarch64")]
+        Int8Kernel::NeonWide => g!(neon::NeonI8),
         #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx2 => g!(avx2::Avx2I8),
         #[cfg(target_arch = "x86_64")]
@@ -595,13 +639,17 @@ impl PackedMatrix {
         self.path
     }
     /// The kernel that runs this matrix: `"avx512-f32"`, `"amx-int8"`, `"avx512-vnni-int8"`,
-    /// `"avx2-fma-f32"`, `"avx2-int8"`, `"portable-f32"` or `"portable-int8"`.
+    /// `"avx2-fma-f32"`, `"avx2-int8"`, `"neon-f32"`, `"neon-dotprod-int8"`, `"neon-int8"`,
+    /// `"portable-f32"` or `"portable-int8"`.
     pub fn kernel_name(&self) -> &'static str {
         match (&self.data, self.path) {
             (Packed::F32(_), Path::Portable) => "portable-f32",
+            (Packed::F32(_), Path::Neon) => "neon-f32",
             (Packed::F32(_), Path::Avx2 | Path::AvxVnni) => "avx2-fma-f32",
             (Packed::F32(_), Path::Avx512 | Path::Amx) => "avx512-f32",
             (Packed::I8(Int8Kernel::Portable, _), _) => "portable-int8",
+            (Packed::I8(Int8Kernel::NeonDot, _), _) => "neon-dotprod-int8",
+            (Packed::I8(Int8Kernel::NeonWide, _), _) => "neon-int8",
             (Packed::I8(Int8Kernel::Avx2, _), _) => "avx2-int8",
             (Packed::I8(Int8Kernel::AvxVnni, _), _) => "avx-vnni-int8",
             (Packed::I8(Int8Kernel::Avx512Vnni, _), _) => "avx512-vnni-int8",
@@ -833,6 +881,10 @@ impl PackedMatrix {
             (Packed::F32(b), Path::Portable) => {
                 gemm_f32::<portable::PortableF32>(b.as_slice(), ci, co, ops, rows, panels)
             }
+            #[cfg(target_arch = "aarch64")]
+            (Packed::F32(b), Path::Neon) => {
+                gemm_f32::<neon::NeonF32>(b.as_slice(), ci, co, ops, rows, panels)
+            }
             #[cfg(target_arch = "x86_64")]
             (Packed::F32(b), Path::Avx2 | Path::AvxVnni) => {
                 gemm_f32::<avx2::Avx2F32>(b.as_slice(), ci, co, ops, rows, panels)
@@ -846,6 +898,14 @@ impl PackedMatrix {
                 match k {
                     Int8Kernel::Portable => {
                         gemm_i8::<portable::PortableI8>(q, s, c, ci, co, ops, rows, panels)
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonDot => {
+                        gemm_i8::<neon::NeonDotI8>(q, s, c, ci, co, ops, rows, panels)
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonWide => {
+                        gemm_i8::<neon::NeonI8>(q, s, c, ci, co, ops, rows, panels)
                     }
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx2 => gemm_i8::<avx2::Avx2I8>(q, s, c, ci, co, ops, rows, panels),
@@ -961,6 +1021,14 @@ impl PackedMatrix {
                 match k {
                     Int8Kernel::Portable => {
                         driver::quantize_rows::<portable::PortableI8>(xp, n, ci, qp, stride, sp)
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonDot => {
+                        driver::quantize_rows::<neon::NeonDotI8>(xp, n, ci, qp, stride, sp)
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonWide => {
+                        driver::quantize_rows::<neon::NeonI8>(xp, n, ci, qp, stride, sp)
                     }
                     #[cfg(target_arch = "x86_64")]
                     Int8Kernel::Avx2 => {

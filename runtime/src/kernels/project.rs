@@ -37,6 +37,7 @@ pub fn depth_row_on(simd: Simd, px: &DepthRow<'_>, out: &mut [[f32; 3]], mut n: 
             "mask row shorter than the depth row"
         );
     }
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))] // set by the x86 bodies only
     let mut u0 = 0;
     #[cfg(target_arch = "x86_64")]
     {

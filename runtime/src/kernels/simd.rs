@@ -28,7 +28,8 @@ impl Simd {
     /// The level of a GEMM path: the same instruction set, so one setting picks both.
     pub fn of(path: Path) -> Simd {
         match path {
-            Path::Portable => Simd::Portable,
+            // aarch64's baseline is NEON, so the portable bodies are NEON code already.
+            Path::Portable | Path::Neon => Simd::Portable,
             Path::Avx2 | Path::AvxVnni => Simd::Avx2,
             Path::Avx512 | Path::Amx => Simd::Avx512,
         }

@@ -410,7 +410,10 @@ fn kernels_path_names_and_override_parse() {
     assert_eq!(Path::parse("amx"), Some(Path::Amx));
     assert_eq!(Path::parse("avx-vnni"), Some(Path::AvxVnni));
     assert_eq!(Path::parse("portable"), Some(Path::Portable));
-    assert_eq!(Path::parse("neon"), None);
+    assert_eq!(Path::parse("neon"), Some(Path::Neon));
+    assert_eq!(Path::parse("NEON"), Some(Path::Neon));
+    assert_eq!(Path::parse("sve"), None);
+    assert!(!Path::Neon.supported() || cfg!(target_arch = "aarch64"));
     assert!(Path::best().supported());
     assert!(default_path().supported());
     let name = active_path();
@@ -421,6 +424,8 @@ fn kernels_path_names_and_override_parse() {
             "avx512",
             "avx2-vnni",
             "avx2-fma",
+            "neon-dotprod",
+            "neon",
             "portable"
         ]
         .contains(&name),

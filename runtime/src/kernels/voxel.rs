@@ -33,6 +33,7 @@ pub fn point_coords_on(
         out.len() >= points.len(),
         "out holds fewer rows than points"
     );
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))] // set by the x86 bodies only
     let mut first = 0;
     #[cfg(target_arch = "x86_64")]
     {
