@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # Cross-builds the runtime's tests for aarch64 and runs them under qemu-user: the kernel tests
 # (kernels::, NEON against the portable path) and the golden-fixture tests (backbone against
-# MinkowskiEngine, heads against EconomicGrasp), once on `-cpu max` (NEON with dotprod and
-# i8mm: the `sdot` int8 kernel) and once on `-cpu cortex-a53` (NEON without dotprod: the
-# widening int8 kernel); then `runtime detect` on the demo scene on 1 and 2 threads, whose
-# grasps must be the same bytes. Speed cannot be measured under emulation (qemu runs the NEON
-# code some 50× slower than a core would, unevenly by instruction).
+# MinkowskiEngine, heads against EconomicGrasp) on each CPU given: `-cpu max` (NEON with
+# dotprod and i8mm: the `smmla` int8 kernel), `-cpu cortex-a76` (dotprod, no i8mm: `sdot`),
+# `-cpu cortex-a53` (neither: the widening int8 kernel); then `runtime detect` on the demo
+# scene on 1 and 2 threads, whose grasps must be the same bytes. Speed cannot be measured under
+# emulation (qemu runs the NEON code some 50× slower than a core would, unevenly by instruction).
 #
-#   runtime/aarch64/test.sh [CPU...]        # default: max cortex-a53
+#   runtime/aarch64/test.sh [CPU...]        # default: max cortex-a76 cortex-a53
 #
 # Installs what is missing (the rustup target; gcc-aarch64-linux-gnu, libc6-dev-arm64-cross and
 # qemu-user through apt-get, as root or with sudo). The x86 build is untouched: the linker and
@@ -15,7 +15,8 @@
 # directory (CARGO_TARGET_DIR, default target/cross) so it never waits on the x86 one.
 # Environment: ECONGRASP_SHARED (fixtures; default ../shared beside the repository),
 # TESTS (test filter of the lib tests, default `kernels::`), GOLDEN (filter of the integration
-# tests, default `golden`), NICE (prefix of the heavy commands, e.g. `nice -n 19`).
+# tests, default `golden`; empty: none), DETECT=0 (no detect runs), NICE (prefix of the heavy
+# commands, e.g. `nice -n 19`).
 set -euo pipefail
 
 root=$(cd "$(dirname "$0")/../.." && pwd)
@@ -23,7 +24,7 @@ cd "$root"
 target=aarch64-unknown-linux-gnu
 sysroot=/usr/aarch64-linux-gnu
 cpus=("$@")
-[ ${#cpus[@]} -gt 0 ] || cpus=(max cortex-a53)
+[ ${#cpus[@]} -gt 0 ] || cpus=(max cortex-a76 cortex-a53)
 nice=${NICE:-}
 shared=$(cd "${ECONGRASP_SHARED:-$root/../shared}" 2>/dev/null && pwd || echo "${ECONGRASP_SHARED:-$root/../shared}")
 export ECONGRASP_SHARED=$shared
@@ -63,7 +64,8 @@ cp "$CARGO_TARGET_DIR/$target/debug/runtime" "$out/runtime"
 
 # --- run -------------------------------------------------------------------------------------
 tests=${TESTS:-kernels::}
-golden=${GOLDEN:-golden}
+golden=${GOLDEN-golden}
+detect=${DETECT:-1}
 status=0
 for cpu in "${cpus[@]}"; do
     qemu=(qemu-aarch64 -L "$sysroot" -cpu "$cpu")
@@ -85,9 +87,10 @@ for cpu in "${cpus[@]}"; do
         --nocapture 2>&1) | grep "active kernel path" | sed "s/^/--- $cpu: /" || true
     run "kernel tests ($tests)" "$out/lib-tests" -q "$tests"
     # forward_time only times the backbone (meaningless under emulation, and slow).
-    run "golden tests ($golden)" "$out/integration-tests" -q "$golden" --skip forward_time
+    [ -z "$golden" ] || run "golden tests ($golden)" "$out/integration-tests" -q "$golden" --skip forward_time
 
     # detect on 1 and 2 threads: the same grasp bytes.
+    [ "$detect" = 1 ] || continue
     for model in models/edge.int8.safetensors models/edge.f32.safetensors; do
         for th in 1 2; do
             ECONGRASP_THREADS=$th $nice "${qemu[@]}" "$out/runtime" detect --model "$model" \

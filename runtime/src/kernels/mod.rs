@@ -5,7 +5,8 @@
 //!
 //! **Matrix kernels.** Weights are packed once at load time into a [`PackedMatrix`]; every
 //! layer of the backbone and the heads multiplies through it, so the kernel choice (portable,
-//! AVX2+FMA, AVX-VNNI, AVX-512/VNNI, AMX; NEON with `sdot` on aarch64) is made in one place.
+//! AVX2+FMA, AVX-VNNI, AVX-512/VNNI, AMX; NEON with `smmla` or `sdot` on aarch64) is made in
+//! one place.
 //!
 //! Convention everywhere: activations are row-major `[rows, cin]`, weights `[cin, cout]`
 //! (MinkowskiEngine's kernel layout), outputs `[rows, cout]`: `y = x · W`.
@@ -172,6 +173,7 @@ impl Path {
     fn int8_kernel(self) -> Int8Kernel {
         match self {
             Path::Portable => Int8Kernel::Portable,
+            Path::Neon if cpu().i8mm => Int8Kernel::NeonMmla,
             Path::Neon if cpu().dotprod => Int8Kernel::NeonDot,
             Path::Neon => Int8Kernel::NeonWide,
             Path::Avx2 => Int8Kernel::Avx2,
@@ -185,9 +187,11 @@ impl Path {
 
     /// Descriptive name of the f32 and int8 kernels of this path on this CPU:
     /// `"avx512-amx"`, `"avx512-vnni"`, `"avx512"` (int8 on AVX2 or AVX-VNNI), `"avx2-vnni"`,
-    /// `"avx2-fma"`, `"neon-dotprod"`, `"neon"` (int8 by widening multiplies) or `"portable"`.
+    /// `"avx2-fma"`, `"neon-i8mm"`, `"neon-dotprod"`, `"neon"` (int8 by widening multiplies) or
+    /// `"portable"`.
     pub fn describe(self) -> &'static str {
         match (self, self.int8_kernel()) {
+            (Path::Neon, Int8Kernel::NeonMmla) => "neon-i8mm",
             (Path::Neon, Int8Kernel::NeonDot) => "neon-dotprod",
             (Path::Neon, _) => "neon",
             (Path::Amx, _) => "avx512-amx",
@@ -212,6 +216,8 @@ impl Path {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Int8Kernel {
     Portable,
+    /// NEON `smmla` (FEAT_I8MM).
+    NeonMmla,
     /// NEON `sdot` (FEAT_DotProd).
     NeonDot,
     /// NEON widening multiplies (`smull`/`smlal`, `sadalp`): any aarch64 core.
@@ -230,9 +236,10 @@ struct CpuFeatures {
     avx512vnni: bool,
     avx512bw: bool,
     avxvnni: bool,
-    /// aarch64: Advanced SIMD (every aarch64 Linux CPU) and FEAT_DotProd.
+    /// aarch64: Advanced SIMD (every aarch64 Linux CPU), FEAT_DotProd, FEAT_I8MM.
     neon: bool,
     dotprod: bool,
+    i8mm: bool,
 }
 
 fn cpu() -> CpuFeatures {
@@ -259,6 +266,7 @@ fn cpu() -> CpuFeatures {
             CpuFeatures {
                 neon: has!("neon"),
                 dotprod: has!("neon") && has!("dotprod"),
+                i8mm: has!("neon") && has!("i8mm"),
                 ..CpuFeatures::default()
             }
         }
@@ -350,7 +358,7 @@ pub const KERNEL_FAMILIES: [&str; 15] = [
 /// Which body each kernel family runs in this process (`ECONGRASP_KERNEL` and the CPU), as
 /// `(family, body)` in [`KERNEL_FAMILIES`] order: `gemm_f32` `"avx512"`, `"avx2-fma"`,
 /// `"neon"` or `"portable"`; `gemm_int8` `"amx"`, `"avx512-vnni"`, `"avx-vnni"`, `"avx2"`,
-/// `"neon-dotprod"`, `"neon"` or `"portable"`; the vector families `"avx512"`, `"avx2"` or `"portable"` (`crop`:
+/// `"neon-i8mm"`, `"neon-dotprod"`, `"neon"` or `"portable"`; the vector families `"avx512"`, `"avx2"` or `"portable"` (`crop`:
 /// `"avx512bw"` where its depth marking has AVX-512BW). No allocation.
 pub fn kernel_paths() -> [(&'static str, &'static str); 15] {
     kernel_paths_at(default_path())
@@ -367,6 +375,7 @@ pub fn kernel_paths_at(path: Path) -> [(&'static str, &'static str); 15] {
     };
     let gemm_int8 = match path.int8_kernel() {
         Int8Kernel::Portable => "portable",
+        Int8Kernel::NeonMmla => "neon-i8mm",
         Int8Kernel::NeonDot => "neon-dotprod",
         Int8Kernel::NeonWide => "neon",
         Int8Kernel::Avx2 => "avx2",
@@ -400,6 +409,7 @@ pub fn body_supported(body: &str) -> bool {
         "portable" => true,
         "neon" => Path::Neon.supported(),
         "neon-dotprod" => Path::Neon.supported() && cpu().dotprod,
+        "neon-i8mm" => Path::Neon.supported() && cpu().i8mm,
         "avx2" => Simd::Avx2.supported(),
         "avx2-fma" => Path::Avx2.supported(),
         "avx-vnni" => cpu().avx2_fma && cpu().avxvnni,
@@ -538,6 +548,8 @@ fn i8_geometry(k: Int8Kernel) -> (usize, usize, usize, usize) {
     match k {
         Int8Kernel::Portable => g!(portable::PortableI8),
         #[cfg(target_arch = "aarch64")]
+        Int8Kernel::NeonMmla => g!(neon::NeonMmlaI8),
+        #[cfg(target_arch = "aarch64")]
         Int8Kernel::NeonDot => g!(neon::NeonDotI8),
         #[cfg(target_arch = "aarch64")]
         Int8Kernel::NeonWide => g!(neon::NeonI8),
@@ -639,7 +651,8 @@ impl PackedMatrix {
         self.path
     }
     /// The kernel that runs this matrix: `"avx512-f32"`, `"amx-int8"`, `"avx512-vnni-int8"`,
-    /// `"avx2-fma-f32"`, `"avx2-int8"`, `"neon-f32"`, `"neon-dotprod-int8"`, `"neon-int8"`,
+    /// `"avx2-fma-f32"`, `"avx2-int8"`, `"neon-f32"`, `"neon-i8mm-int8"`, `"neon-dotprod-int8"`,
+    /// `"neon-int8"`,
     /// `"portable-f32"` or `"portable-int8"`.
     pub fn kernel_name(&self) -> &'static str {
         match (&self.data, self.path) {
@@ -648,6 +661,7 @@ impl PackedMatrix {
             (Packed::F32(_), Path::Avx2 | Path::AvxVnni) => "avx2-fma-f32",
             (Packed::F32(_), Path::Avx512 | Path::Amx) => "avx512-f32",
             (Packed::I8(Int8Kernel::Portable, _), _) => "portable-int8",
+            (Packed::I8(Int8Kernel::NeonMmla, _), _) => "neon-i8mm-int8",
             (Packed::I8(Int8Kernel::NeonDot, _), _) => "neon-dotprod-int8",
             (Packed::I8(Int8Kernel::NeonWide, _), _) => "neon-int8",
             (Packed::I8(Int8Kernel::Avx2, _), _) => "avx2-int8",
@@ -900,6 +914,10 @@ impl PackedMatrix {
                         gemm_i8::<portable::PortableI8>(q, s, c, ci, co, ops, rows, panels)
                     }
                     #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonMmla => {
+                        gemm_i8::<neon::NeonMmlaI8>(q, s, c, ci, co, ops, rows, panels)
+                    }
+                    #[cfg(target_arch = "aarch64")]
                     Int8Kernel::NeonDot => {
                         gemm_i8::<neon::NeonDotI8>(q, s, c, ci, co, ops, rows, panels)
                     }
@@ -1021,6 +1039,10 @@ impl PackedMatrix {
                 match k {
                     Int8Kernel::Portable => {
                         driver::quantize_rows::<portable::PortableI8>(xp, n, ci, qp, stride, sp)
+                    }
+                    #[cfg(target_arch = "aarch64")]
+                    Int8Kernel::NeonMmla => {
+                        driver::quantize_rows::<neon::NeonMmlaI8>(xp, n, ci, qp, stride, sp)
                     }
                     #[cfg(target_arch = "aarch64")]
                     Int8Kernel::NeonDot => {

@@ -424,6 +424,7 @@ fn kernels_path_names_and_override_parse() {
             "avx512",
             "avx2-vnni",
             "avx2-fma",
+            "neon-i8mm",
             "neon-dotprod",
             "neon",
             "portable"
