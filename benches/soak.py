@@ -69,14 +69,18 @@ def windows(times_s, values):
 
 
 def resident_bytes(pid):
+    """VmRSS, and its anonymous (heap, stacks) and shared-memory (iceoryx2 pools) parts, in bytes."""
+    want = {"VmRSS:": "rss", "RssAnon:": "anon", "RssShmem:": "shmem"}
+    out = {}
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) * 1024
+                key = line.split(":")[0] + ":"
+                if key in want:
+                    out[want[key]] = int(line.split()[1]) * 1024
     except OSError:
         return None
-    return None
+    return out if "rss" in out else None
 
 
 def svg(path, title, latency_rows, latency_label, rss_points):
@@ -160,6 +164,12 @@ def run_bench(a):
     print(json.dumps(summary))
 
 
+def growth(values):
+    """MB from the first of the values to the largest (None without values)."""
+    values = [v for v in values if v is not None]
+    return (max(values) - values[0]) / 1e6 if values else None
+
+
 def run_serve(a):
     service = f"soak{os.getpid()}"
     count = int(a.seconds * a.rate)
@@ -176,11 +186,12 @@ def run_serve(a):
          INTRINSICS, "--as-depth", "--service", service, "--rate", str(a.rate),
          "--count", str(count), "--linger", "2"])
     t0 = time.time()
-    rss = []
+    rss, parts = [], []
     while publish.poll() is None:
         b = resident_bytes(serve.pid)
         if b is not None:
-            rss.append((time.time() - t0, b))
+            rss.append((time.time() - t0, b["rss"]))
+            parts.append((time.time() - t0, b.get("anon"), b.get("shmem")))
         time.sleep(1.0)
     time.sleep(2.0)
     for p in (serve, controller):
@@ -209,10 +220,12 @@ def run_serve(a):
         "serve_rss_first_mb": rss[0][1] / 1e6 if rss else None,
         "serve_rss_last_mb": rss[-1][1] / 1e6 if rss else None,
         f"serve_rss_growth_after_{a.settle:.0f}s_mb": (max(after) - after[0]) / 1e6 if after else None,
+        f"serve_anon_growth_after_{a.settle:.0f}s_mb": growth([p[1] for p in parts if p[0] >= a.settle]),
+        f"serve_shmem_growth_after_{a.settle:.0f}s_mb": growth([p[2] for p in parts if p[0] >= a.settle]),
         "loadavg": open("/proc/loadavg").read().split()[:3],
     }
     with open(os.path.join(a.out, "soak-serve.json"), "w") as f:
-        json.dump({"summary": summary, "rss": rss}, f)
+        json.dump({"summary": summary, "rss": rss, "anon_shmem": parts}, f)
     svg(os.path.join(a.out, "soak-serve.svg"),
         f"publish {a.rate:g} Hz -> serve -> controller, {count} frames over {a.seconds:.0f} s",
         windows(times, e2e), "end-to-end ms", rss)
@@ -300,7 +313,8 @@ def run_crash(a):
     summary = {
         "seconds": a.seconds, "rate_hz": a.rate, "kills": len(events),
         "kills_by_victim": {v: len(ts) for v, ts in pickups.items()},
-        "pickup_s": {v: {"max": max((t for t in ts if t is not None), default=None),
+        "pickup_s": {v: {"p50": nearest_rank(sorted(t for t in ts if t is not None), 50),
+                         "max": max((t for t in ts if t is not None), default=None),
                          "never": sum(t is None for t in ts)} for v, ts in pickups.items()},
         "grasp_frames_received": len(recs),
         "longest_gap_outside_kills_s": gap,
