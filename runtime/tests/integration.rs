@@ -2196,6 +2196,43 @@ mod bench {
         assert_eq!(v["rss_within_limit"], true, "{v}");
     }
 
+    /// The soak form: `--seconds` stops the measured frames (before `--frames`), `--rss-every`
+    /// samples the resident set between frames without allocating; nonsense values are refused.
+    #[test]
+    fn bench_soak_stops_on_time_and_samples_memory() {
+        let model = small_model_file(Quantization::Int8PerChannel, "soak");
+        let m = model.to_str().unwrap();
+        let v = bench_json(&[
+            "--model",
+            m,
+            "--seconds",
+            "0.5",
+            "--frames",
+            "100000",
+            "--rss-every",
+            "2",
+            "--warmup",
+            "1",
+        ]);
+        let frames = v["frames"].as_u64().unwrap();
+        assert!((1..100_000).contains(&frames), "{v}");
+        assert!(finite(&v, "measured_seconds") >= 0.5, "{v}");
+        assert_eq!(v["allocations_per_frame"].as_f64(), Some(0.0), "{v}");
+        let samples = v["rss_samples"].as_array().unwrap();
+        assert_eq!(samples.len() as u64, frames.div_ceil(2), "{v}");
+        assert!(samples.iter().all(|s| s[2].as_u64().unwrap() > 0), "{v}");
+        assert!(v["rss_growth_bytes"].as_u64().is_some(), "{v}");
+        for bad in [["--seconds", "0"], ["--rss-every", "0"]] {
+            let out = Command::new(env!("CARGO_BIN_EXE_runtime"))
+                .args(["bench", "--model", m])
+                .args(bad)
+                .output()
+                .unwrap();
+            assert!(!out.status.success());
+            assert!(String::from_utf8_lossy(&out.stderr).contains(bad[0]));
+        }
+    }
+
     #[test]
     fn bench_reports_stages_without_allocating() {
         for quant in [Quantization::F32, Quantization::Int8PerChannel] {
