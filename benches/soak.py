@@ -170,21 +170,32 @@ def growth(values):
     return (max(values) - values[0]) / 1e6 if values else None
 
 
+def serve_cmd(a, service):
+    """`runtime serve` on the Kinect frame's depth service, as every run here starts it."""
+    return [a.runtime, "serve", "--model", a.model, "--service", service, "--input", "depth",
+            "--workspace-mask", os.path.join(a.data, "workspace_mask.png"), "--nms", "--top", "10"]
+
+
+def publish_cmd(a, service, count, *extra):
+    """`runtime publish` of the Kinect depth frame `count` times at `a.rate`."""
+    return [a.runtime, "publish", "--input", os.path.join(a.data, "depth.png"), "--intrinsics",
+            INTRINSICS, "--as-depth", "--service", service, "--rate", str(a.rate),
+            "--count", str(count), *extra]
+
+
+def controller_cmd(a, service, log_path):
+    return [a.controller, "--service", service, "--log", log_path]
+
+
 def run_serve(a):
     service = f"soak{os.getpid()}"
     count = int(a.seconds * a.rate)
-    serve = subprocess.Popen(
-        [a.runtime, "serve", "--model", a.model, "--service", service, "--input", "depth",
-         "--workspace-mask", os.path.join(a.data, "workspace_mask.png"), "--nms", "--top", "10"],
-        stderr=subprocess.PIPE, text=True)
+    serve = subprocess.Popen(serve_cmd(a, service), stderr=subprocess.PIPE, text=True)
     log_path = os.path.join(a.out, "soak-serve-controller.jsonl")
-    controller = subprocess.Popen([a.controller, "--service", service, "--log", log_path],
-                                  stdout=subprocess.PIPE, text=True)
+    controller = subprocess.Popen(controller_cmd(a, service, log_path), stdout=subprocess.PIPE,
+                                  text=True)
     time.sleep(1.0)
-    publish = subprocess.Popen(
-        [a.runtime, "publish", "--input", os.path.join(a.data, "depth.png"), "--intrinsics",
-         INTRINSICS, "--as-depth", "--service", service, "--rate", str(a.rate),
-         "--count", str(count), "--linger", "2"])
+    publish = subprocess.Popen(publish_cmd(a, service, count, "--linger", "2"))
     t0 = time.time()
     rss, parts = [], []
     while publish.poll() is None:
@@ -246,16 +257,12 @@ class Pipeline:
     def start(self, name):
         a = self.a
         if name == "serve":
-            cmd = [a.runtime, "serve", "--model", a.model, "--service", self.service, "--input",
-                   "depth", "--workspace-mask", os.path.join(a.data, "workspace_mask.png"),
-                   "--nms", "--top", "10"]
+            cmd = serve_cmd(a, self.service)
         elif name == "controller":
             self.logs.append(os.path.join(a.out, f"crash-controller-{len(self.logs)}.jsonl"))
-            cmd = [a.controller, "--service", self.service, "--log", self.logs[-1]]
+            cmd = controller_cmd(a, self.service, self.logs[-1])
         else:
-            cmd = [a.runtime, "publish", "--input", os.path.join(a.data, "depth.png"),
-                   "--intrinsics", INTRINSICS, "--as-depth", "--service", self.service,
-                   "--rate", str(a.rate), "--count", str(10**9), "--wait-subscriber", "30"]
+            cmd = publish_cmd(a, self.service, 10**9, "--wait-subscriber", "30")
         self.procs[name] = subprocess.Popen(cmd, env=self.env, stdout=subprocess.DEVNULL,
                                             stderr=subprocess.DEVNULL)
 
