@@ -214,7 +214,9 @@ fn bench_sparse_conv(c: &mut Criterion) {
     let pool = ThreadPool::new(2);
     for &(cin, cout) in &[(32usize, 32usize), (64, 64)] {
         let shape = format!("{n}x27x{cin}-{cout}");
-        let x = rand_vec(n * cin, 3);
+        // The backbone's convolutions see BatchNorm + ReLU outputs: non-negative rows, which
+        // the AVX2 int8 kernel multiplies without a sign step.
+        let x: Vec<f32> = rand_vec(n * cin, 3).iter().map(|v| v.max(0.0)).collect();
         let ws: Vec<Vec<f32>> = (0..27).map(|k| rand_vec(cin * cout, 10 + k)).collect();
         let mut y = vec![0f32; n * cout];
         let flops = kernels::gemm_flops(pairs, cin, cout);

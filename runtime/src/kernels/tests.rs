@@ -340,6 +340,54 @@ fn kernels_int8_every_path_matches_reference_and_f32_within_bound() {
     }
 }
 
+/// Rows after a ReLU (every activation in 0..=127) take the AVX2 kernel's tile without
+/// `psignb`; a single negative value anywhere in a block, the strip's tail included, must send
+/// it back to the signed tile. Both give the reference's integers, and the extreme products
+/// (127 · −128 and 127 · 127 in every pair, the `pmaddubsw` saturation bound) stay exact.
+#[test]
+fn kernels_int8_nonnegative_rows_and_worst_case_are_exact() {
+    let mut rng = Rng(77);
+    let check =
+        |x: &[f32], q: &[i8], s: &[f32], rows: usize, cin: usize, cout: usize, what: &str| {
+            let want = reference_i8(x, q, s, rows, cin, cout);
+            for p in paths() {
+                let m = PackedMatrix::from_i8_on(p, cin, cout, q, s);
+                let mut y = vec![0f32; rows * cout];
+                m.matmul_with(None, x, rows, &mut y, false);
+                assert_eq!(y, want, "{} {what} {rows}x{cin}x{cout}", m.kernel_name());
+            }
+        };
+    for &(rows, cin, cout) in SHAPES {
+        if cin > driver::KC_I8 {
+            continue; // two K chunks round twice: covered against portable above
+        }
+        let s: Vec<f32> = (0..cout).map(|o| 0.01 + 0.001 * (o % 5) as f32).collect();
+        let q: Vec<i8> = (0..cin * cout)
+            .map(|_| (rng.next() * 128.0).floor().clamp(-128.0, 127.0) as i8)
+            .collect();
+        let relu: Vec<f32> = rng.vec(rows * cin).iter().map(|v| v.max(0.0)).collect();
+        check(&relu, &q, &s, rows, cin, cout, "relu rows");
+        // one negative value in the last column of the middle row: that block is signed
+        let mut mixed = relu.clone();
+        mixed[(rows / 2) * cin + cin - 1] = -0.5;
+        check(&mixed, &q, &s, rows, cin, cout, "one negative");
+        // every activation quantises to 127 (or −127), every weight is −128 or 127
+        let wq: Vec<i8> = (0..cin * cout)
+            .map(|i| {
+                if (i / cout + i % cout) % 2 == 0 {
+                    -128
+                } else {
+                    127
+                }
+            })
+            .collect();
+        let ones = vec![1.0f32; rows * cin];
+        check(&ones, &wq, &s, rows, cin, cout, "worst case");
+        let minus: Vec<f32> = ones.iter().map(|v| -v).collect();
+        check(&minus, &wq, &s, rows, cin, cout, "worst case, negative");
+    }
+}
+
 #[test]
 fn kernels_int8_gather_scatter_matches_dense() {
     let mut rng = Rng(99);
@@ -660,4 +708,41 @@ fn kernels_strided_output_rejects_rows_past_the_buffer() {
         &mut y,
         5,
     );
+}
+
+/// The AVX2 quantiser against the scalar definition: ties to even, clamping, every tail length.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn kernels_avx2_quantize_matches_scalar() {
+    use driver::I8Kernel;
+    if !Path::Avx2.supported() {
+        eprintln!("skipped: no AVX2");
+        return;
+    }
+    let mut rng = Rng(5);
+    for n in 0..100 {
+        // halves (ties), values past the clamp and ordinary ones
+        let x: Vec<f32> = (0..n)
+            .map(|i| match i % 3 {
+                0 => (i as f32 - 50.0) + 0.5,
+                1 => rng.next() * 300.0,
+                _ => rng.next() * 127.0,
+            })
+            .collect();
+        for xor in [0u8, 0x80] {
+            let mut want = vec![0u8; n];
+            int8::quantize(&x, 1.0, xor, &mut want);
+            let mut got = vec![7u8; n + 1];
+            // SAFETY: AVX2 checked above; `x` and `got` hold `n` values.
+            unsafe {
+                if xor == 0 {
+                    avx2::Avx2I8::quantize(x.as_ptr(), n, 1.0, got.as_mut_ptr());
+                } else {
+                    avx2::AvxVnniI8::quantize(x.as_ptr(), n, 1.0, got.as_mut_ptr());
+                }
+            }
+            assert_eq!(&got[..n], &want[..], "n = {n}, xor = {xor:#x}");
+            assert_eq!(got[n], 7, "n = {n}: wrote past the end");
+        }
+    }
 }
