@@ -23,6 +23,11 @@ pub struct Args {
     /// Store the weights in int8 (per output channel) instead of f32.
     #[arg(long)]
     pub int8: bool,
+    /// Seeds the heads run on per frame (default: the preset's, edge 256, paper 1024). The
+    /// heads work seed by seed, so the same weights serve any count up to the points sampled;
+    /// more seeds cover the objects more densely and cost heads time.
+    #[arg(long)]
+    pub seeds: Option<usize>,
     /// Print the writer's report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -90,7 +95,15 @@ pub fn write_net(
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let (net, _, meta) = checkpoint::load(&a.ckpt, 0.0)?;
+    let (mut net, _, meta) = checkpoint::load(&a.ckpt, 0.0)?;
+    if let Some(seeds) = a.seeds {
+        anyhow::ensure!(
+            (1..=net.cfg.num_points).contains(&seeds),
+            "--seeds {seeds}: must be in 1..={} (the points the preset samples)",
+            net.cfg.num_points
+        );
+        net.cfg.num_seeds = seeds;
+    }
     let quant = if a.int8 {
         Quantization::Int8PerChannel
     } else {

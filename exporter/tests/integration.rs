@@ -1763,6 +1763,20 @@ mod train_synth {
             let g = e.detect(&cloud).unwrap();
             assert!(!g.is_empty() && g.iter().all(|g| g.score.is_finite()));
         }
+        // --seeds: the same network on another seed count; out of range is refused.
+        let s64 = r.join("m.s64.safetensors");
+        let (ck_s, s64_s) = (ck.to_str().unwrap(), s64.to_str().unwrap());
+        run(&["export", "--ckpt", ck_s, "--out", s64_s, "--seeds", "64"]);
+        let mut arch = Model::load(&s64).unwrap().arch().clone();
+        assert_eq!(arch.num_seeds, 64);
+        arch.num_seeds = econgrasp_runtime::model_format::ArchConfig::edge().num_seeds;
+        assert_eq!(arch, econgrasp_runtime::model_format::ArchConfig::edge());
+        let o = Command::new(exe())
+            .args(["export", "--ckpt", ck_s, "--out", s64_s, "--seeds", "0"])
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("--seeds 0: must be in 1..=10000"));
         // A file that is not a checkpoint is refused with the reason.
         let o = Command::new(exe())
             .args(["export", "--ckpt"])

@@ -783,7 +783,7 @@ mod tests {
             ..Default::default()
         });
         let want = grasp_bits(e.detect(&cloud[..n]).unwrap());
-        assert_eq!(want.len(), 17 * 256);
+        assert_eq!(want.len(), 17 * model.arch().num_seeds);
         assert_eq!(grasp_bits(e.detect_depth(&frame).unwrap()), want);
         assert_eq!(e.stats().input_points, n);
     }
