@@ -136,6 +136,7 @@ impl I8Kernel for AmxI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        _nonneg: bool,
     ) {
         debug_assert!(groups.is_multiple_of(16) && mr <= 32);
         let two_rows = mr > 16;

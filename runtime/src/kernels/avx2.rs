@@ -188,35 +188,6 @@ unsafe fn i8_tile<const MR: usize, const NV: usize, const NONNEG: bool>(
     }
 }
 
-/// [`i8_tile`] for `mr` rows and a panel of `stride` columns.
-#[allow(clippy::too_many_arguments)]
-unsafe fn avx2_i8_tile<const NONNEG: bool>(
-    mr: usize,
-    groups: usize,
-    a: *const u8,
-    b: *const i8,
-    stride: usize,
-    c: &[*mut f32; MAX_MR],
-    nvalid: usize,
-    accumulate: bool,
-    sa: &[f32; MAX_MR],
-    sw: *const f32,
-) {
-    macro_rules! go {
-        ($nv:literal; $($m:literal)*) => {
-            match mr {
-                $($m => i8_tile::<$m, $nv, NONNEG>(groups, a, b, c, nvalid, accumulate, sa, sw),)*
-                _ => unreachable!(),
-            }
-        };
-    }
-    if stride == 16 {
-        go!(2; 1 2 3 4)
-    } else {
-        go!(1; 1 2 3 4)
-    }
-}
-
 impl I8Kernel for Avx2I8 {
     const MR: usize = 4;
     const NR: usize = 16;
@@ -234,43 +205,27 @@ impl I8Kernel for Avx2I8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        nonneg: bool,
     ) {
-        avx2_i8_tile::<false>(mr, groups, a, b, stride, c, nvalid, accumulate, sa, sw)
+        macro_rules! go {
+            ($nn:literal, $nv:literal; $($m:literal)*) => {
+                match mr {
+                    $($m => i8_tile::<$m, $nv, $nn>(groups, a, b, c, nvalid, accumulate, sa, sw),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        match (nonneg, stride == 16) {
+            (true, true) => go!(true, 2; 1 2 3 4),
+            (true, false) => go!(true, 1; 1 2 3 4),
+            (false, true) => go!(false, 2; 1 2 3 4),
+            (false, false) => go!(false, 1; 1 2 3 4),
+        }
     }
     unsafe fn strip_nonneg(a: *const u8, mr: usize, bytes: usize) -> bool {
         strip_nonneg_avx2(a, mr, bytes)
     }
-    unsafe fn tile_nonneg(
-        mr: usize,
-        groups: usize,
-        a: *const u8,
-        b: *const i8,
-        stride: usize,
-        c: &[*mut f32; MAX_MR],
-        nvalid: usize,
-        accumulate: bool,
-        sa: &[f32; MAX_MR],
-        sw: *const f32,
-        _corr: *const i32,
-    ) {
-        avx2_i8_tile::<true>(mr, groups, a, b, stride, c, nvalid, accumulate, sa, sw)
-    }
-    unsafe fn load_rows(
-        src: &[*const u8; MAX_MR],
-        mr: usize,
-        k0: usize,
-        n: usize,
-        dst: *mut u8,
-        padded: usize,
-    ) {
-        load_rows_avx2(src, mr, k0, n, dst, padded, Self::XOR)
-    }
-    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
-        absmax_avx2(x, n)
-    }
-    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        quantize_avx2(x, n, inv, 0, dst)
-    }
+    avx2_row_passes!();
 }
 
 #[inline]
@@ -330,6 +285,7 @@ impl I8Kernel for AvxVnniI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         corr: *const i32,
+        _nonneg: bool,
     ) {
         macro_rules! go {
             ($nv:literal; $($m:literal)*) => {
@@ -345,23 +301,32 @@ impl I8Kernel for AvxVnniI8 {
             go!(1; 1 2 3 4 5 6)
         }
     }
-    unsafe fn load_rows(
-        src: &[*const u8; MAX_MR],
-        mr: usize,
-        k0: usize,
-        n: usize,
-        dst: *mut u8,
-        padded: usize,
-    ) {
-        load_rows_avx2(src, mr, k0, n, dst, padded, Self::XOR)
-    }
-    unsafe fn absmax(x: *const f32, n: usize) -> f32 {
-        absmax_avx2(x, n)
-    }
-    unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
-        quantize_avx2(x, n, inv, 0x80, dst)
-    }
+    avx2_row_passes!();
 }
+
+/// The AVX2 row passes of an int8 kernel (strip loads, absmax, quantisation) with its own
+/// `XOR` byte: one definition for the `pmaddubsw` and the AVX-VNNI kernels.
+macro_rules! avx2_row_passes {
+    () => {
+        unsafe fn load_rows(
+            src: &[*const u8; MAX_MR],
+            mr: usize,
+            k0: usize,
+            n: usize,
+            dst: *mut u8,
+            padded: usize,
+        ) {
+            load_rows_avx2(src, mr, k0, n, dst, padded, Self::XOR)
+        }
+        unsafe fn absmax(x: *const f32, n: usize) -> f32 {
+            absmax_avx2(x, n)
+        }
+        unsafe fn quantize(x: *const f32, n: usize, inv: f32, dst: *mut u8) {
+            quantize_avx2(x, n, inv, Self::XOR, dst)
+        }
+    };
+}
+use avx2_row_passes;
 
 /// [`I8Kernel::load_rows`] in 32-byte dword-masked loads (`n` is a multiple of 4) instead of a
 /// `memcpy` call per row, which cost more than the products on rows of 32 bytes.

@@ -182,6 +182,7 @@ impl I8Kernel for Avx512Vnni {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         corr: *const i32,
+        _nonneg: bool,
     ) {
         macro_rules! go {
             ($nv:literal; $($m:literal)*) => {

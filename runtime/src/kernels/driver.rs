@@ -68,6 +68,9 @@ pub(crate) trait I8Kernel {
     /// # Safety
     /// CPU features present.
     unsafe fn begin() {}
+    /// `nonneg`: [`strip_nonneg`](Self::strip_nonneg) accepted the strip (a kernel may then
+    /// take a shorter instruction sequence for the same integers).
+    ///
     /// # Safety
     /// As for [`F32Kernel::tile`]; `sw` (and `corr` unless null) hold `stride` values.
     #[allow(clippy::too_many_arguments)]
@@ -83,38 +86,17 @@ pub(crate) trait I8Kernel {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         corr: *const i32,
+        nonneg: bool,
     );
     /// Whether the first `mr` rows of the strip at `a`, `bytes` each (a multiple of 4), are all
-    /// in `0..=127`: a kernel with a faster tile for such rows ([`tile_nonneg`](Self::tile_nonneg))
-    /// says so, the others answer `false`. Rows after a ReLU, most of the network, pass.
+    /// in `0..=127`, passed on to [`tile`](Self::tile) as `nonneg`: a kernel with a faster tile
+    /// for such rows says so, the others answer `false`. Rows after a ReLU, most of the network,
+    /// pass.
     ///
     /// # Safety
     /// The strip rows valid for `bytes` reads; CPU features present.
     unsafe fn strip_nonneg(_a: *const u8, _mr: usize, _bytes: usize) -> bool {
         false
-    }
-    /// [`tile`](Self::tile) for a strip that [`strip_nonneg`](Self::strip_nonneg) accepted:
-    /// the same integers and the same bits, sooner.
-    ///
-    /// # Safety
-    /// As for [`tile`](Self::tile).
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn tile_nonneg(
-        mr: usize,
-        groups: usize,
-        a: *const u8,
-        b: *const i8,
-        stride: usize,
-        c: &[*mut f32; MAX_MR],
-        nvalid: usize,
-        accumulate: bool,
-        sa: &[f32; MAX_MR],
-        sw: *const f32,
-        corr: *const i32,
-    ) {
-        Self::tile(
-            mr, groups, a, b, stride, c, nvalid, accumulate, sa, sw, corr,
-        )
     }
     /// Copies `n` prequantised bytes of a row into the strip at `dst` and pads it with `XOR`
     /// up to `padded` bytes (bytes after `padded`, up to the next multiple of 64 inside the
@@ -378,35 +360,20 @@ pub(crate) unsafe fn gemm_i8<K: I8Kernel>(
                 } else {
                     std::ptr::null()
                 };
-                if nonneg {
-                    K::tile_nonneg(
-                        mr,
-                        kcp / 4,
-                        a,
-                        b,
-                        stride,
-                        &cs,
-                        w,
-                        ops.accumulate || c > 0,
-                        &sa,
-                        sw.as_ptr().add(j0),
-                        cr,
-                    );
-                } else {
-                    K::tile(
-                        mr,
-                        kcp / 4,
-                        a,
-                        b,
-                        stride,
-                        &cs,
-                        w,
-                        ops.accumulate || c > 0,
-                        &sa,
-                        sw.as_ptr().add(j0),
-                        cr,
-                    );
-                }
+                K::tile(
+                    mr,
+                    kcp / 4,
+                    a,
+                    b,
+                    stride,
+                    &cs,
+                    w,
+                    ops.accumulate || c > 0,
+                    &sa,
+                    sw.as_ptr().add(j0),
+                    cr,
+                    nonneg,
+                );
             }
         }
         i0 += mr;

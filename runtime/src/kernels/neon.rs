@@ -200,6 +200,7 @@ impl I8Kernel for NeonDotI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        _nonneg: bool,
     ) {
         macro_rules! go {
             ($nv:literal; $($m:literal)*) => {
@@ -303,6 +304,7 @@ impl I8Kernel for NeonI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        _nonneg: bool,
     ) {
         macro_rules! go {
             ($nv:literal; $($m:literal)*) => {
@@ -426,6 +428,7 @@ impl I8Kernel for NeonMmlaI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        _nonneg: bool,
     ) {
         macro_rules! go {
             ($nv:literal, $cp:literal; $($m:literal $rp:literal)*) => {

@@ -248,6 +248,7 @@ impl I8Kernel for PortableI8 {
         sa: &[f32; MAX_MR],
         sw: *const f32,
         _corr: *const i32,
+        _nonneg: bool,
     ) {
         match mr {
             4 => i8_tile::<4>(groups, a, b, c, nvalid, accumulate, sa, sw),
