@@ -415,10 +415,16 @@ pub enum Family {
     Mug,
     Bottle,
     Bowl,
+    /// Convex hull of a few random points: flat facets and sharp edges, like the Dex-Net
+    /// adversarial objects' faceted parts.
+    Polytope,
+    /// A random star-shaped polygon extruded: concave notches and parallel faces.
+    Prism,
 }
 
 impl Family {
-    pub const ALL: [Family; 9] = [
+    /// The families of synth-v1's procedural training objects (fixed: the preset depends on it).
+    pub const SYNTH_V1: [Family; 9] = [
         Family::Box,
         Family::Cylinder,
         Family::Ellipsoid,
@@ -429,6 +435,23 @@ impl Family {
         Family::Bottle,
         Family::Bowl,
     ];
+    pub const ALL: [Family; 11] = [
+        Family::Box,
+        Family::Cylinder,
+        Family::Ellipsoid,
+        Family::Cone,
+        Family::Capsule,
+        Family::Torus,
+        Family::Mug,
+        Family::Bottle,
+        Family::Bowl,
+        Family::Polytope,
+        Family::Prism,
+    ];
+
+    pub fn parse(name: &str) -> Option<Family> {
+        Family::ALL.into_iter().find(|f| f.name() == name)
+    }
 
     pub fn name(self) -> &'static str {
         match self {
@@ -441,6 +464,8 @@ impl Family {
             Family::Mug => "mug",
             Family::Bottle => "bottle",
             Family::Bowl => "bowl",
+            Family::Polytope => "polytope",
+            Family::Prism => "prism",
         }
     }
 
@@ -477,6 +502,32 @@ impl Family {
                 32,
             ),
             Family::Bowl => procedural::bowl(r.range(0.06, 0.09), r.range(0.04, 0.07), 0.005, 32),
+            Family::Polytope => {
+                let semi = [
+                    r.range(0.02, 0.045),
+                    r.range(0.025, 0.06),
+                    r.range(0.02, 0.06),
+                ];
+                let n = 6 + r.below(9);
+                let pts: Vec<[f32; 3]> = (0..n)
+                    .map(|_| {
+                        let d = [r.normal(), r.normal(), r.normal()];
+                        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-6);
+                        [0, 1, 2].map(|k| semi[k] * d[k] / l)
+                    })
+                    .collect();
+                // A degenerate draw (all points near a plane) falls back to a box.
+                procedural::convex_polytope(&pts)
+                    .unwrap_or_else(|| procedural::cuboid(semi[0], semi[1], semi[2]))
+            }
+            Family::Prism => {
+                let n = 5 + r.below(6);
+                let (outer, inner) = (r.range(0.025, 0.05), r.range(0.4, 0.9));
+                let radii: Vec<f32> = (0..2 * n)
+                    .map(|i| outer * if i % 2 == 0 { r.range(0.8, 1.0) } else { inner })
+                    .collect();
+                procedural::star_prism(&radii, r.range(0.02, 0.09))
+            }
         };
         m.centered()
     }
@@ -565,6 +616,41 @@ pub mod procedural {
                     m.triangles.push([b, d, c]);
                 }
             }
+        }
+        m
+    }
+
+    /// Convex hull of `points`, or `None` when they span no volume.
+    pub fn convex_polytope(points: &[[f32; 3]]) -> Option<Mesh> {
+        let cloud = Mesh {
+            vertices: points.to_vec(),
+            triangles: Vec::new(),
+        };
+        let hull = cloud.convex_hull().ok()?;
+        (hull.volume_and_centroid().0 > 1e-6).then_some(hull)
+    }
+
+    /// Prism of height `h` over a polygon that is star-shaped about the z axis: vertex `i` at
+    /// angle 2πi/n and radius `radii[i]`. The caps are fans from the centre.
+    pub fn star_prism(radii: &[f32], h: f32) -> Mesh {
+        let n = radii.len();
+        let mut m = Mesh::default();
+        for z in [0.0, h] {
+            for (i, &rad) in radii.iter().enumerate() {
+                let a = TAU * i as f32 / n as f32;
+                m.vertices.push([rad * a.cos(), rad * a.sin(), z]);
+            }
+        }
+        let (bottom, top) = (2 * n as u32, 2 * n as u32 + 1);
+        m.vertices.push([0.0, 0.0, 0.0]);
+        m.vertices.push([0.0, 0.0, h]);
+        for i in 0..n as u32 {
+            let j = (i + 1) % n as u32;
+            let (a, b, c, d) = (i, j, i + n as u32, j + n as u32);
+            m.triangles.push([a, b, d]);
+            m.triangles.push([a, d, c]);
+            m.triangles.push([bottom, j, i]);
+            m.triangles.push([top, c, d]);
         }
         m
     }
@@ -837,14 +923,14 @@ impl ObjectSet {
     }
 
     /// `count` procedural objects cycling through the families, object k seeded by `seed + k`.
-    pub fn procedural(count: usize, seed: u64) -> Result<ObjectSet> {
+    /// `count` procedural objects cycling through `families`, seeds `seed, seed + 1, …`.
+    pub fn procedural(families: &[Family], count: usize, seed: u64) -> Result<ObjectSet> {
+        ensure!(
+            count == 0 || !families.is_empty(),
+            "no families to draw from"
+        );
         let objects = (0..count)
-            .map(|k| {
-                Object::procedural(
-                    Family::ALL[k % Family::ALL.len()],
-                    seed.wrapping_add(k as u64),
-                )
-            })
+            .map(|k| Object::procedural(families[k % families.len()], seed.wrapping_add(k as u64)))
             .collect::<Result<Vec<_>>>()?;
         Ok(ObjectSet { objects })
     }
@@ -928,7 +1014,13 @@ mod tests {
     #[test]
     fn procedural_families_are_closed_and_outward() {
         for f in Family::ALL {
-            for seed in 0..3 {
+            // The random-shape families get more draws: their topology varies with the seed.
+            let seeds = if matches!(f, Family::Polytope | Family::Prism) {
+                40
+            } else {
+                3
+            };
+            for seed in 0..seeds {
                 let m = f.generate(seed);
                 assert_eq!(m.open_edge_fraction(), 0.0, "{f:?} is not closed");
                 let (vol, _) = m.volume_and_centroid();

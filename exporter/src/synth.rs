@@ -43,9 +43,14 @@ pub struct Args {
     /// Seed of everything.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Procedural objects added to the object list (without a preset).
+    /// Procedural objects added to the object list; with a preset, extra training objects
+    /// (seeded by `--seed`, never the preset's own).
     #[arg(long, default_value_t = 0)]
     pub procedural: usize,
+    /// Families the `--procedural` objects cycle through (comma-separated; default all:
+    /// box,cylinder,ellipsoid,cone,capsule,torus,mug,bottle,bowl,polytope,prism).
+    #[arg(long, value_delimiter = ',')]
+    pub families: Vec<String>,
     /// Use only the first N meshes of each `--objects` folder.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -123,6 +128,22 @@ pub fn plan(a: &Args) -> Result<(ObjectSet, Plan)> {
     }
 }
 
+/// The families `--families` names (all when empty).
+fn families(a: &Args) -> Result<Vec<Family>> {
+    if a.families.is_empty() {
+        return Ok(Family::ALL.to_vec());
+    }
+    a.families
+        .iter()
+        .map(|n| {
+            Family::parse(n.trim()).with_context(|| {
+                let known: Vec<_> = Family::ALL.iter().map(|f| f.name()).collect();
+                format!("unknown family `{n}` (known: {})", known.join(", "))
+            })
+        })
+        .collect()
+}
+
 fn plan_custom(a: &Args) -> Result<(ObjectSet, Plan)> {
     let mut set = ObjectSet::default();
     for d in &a.objects {
@@ -131,6 +152,7 @@ fn plan_custom(a: &Args) -> Result<(ObjectSet, Plan)> {
         set.extend(ObjectSet::load_files(&files)?);
     }
     set.extend(ObjectSet::procedural(
+        &families(a)?,
         a.procedural,
         a.seed.wrapping_add(1000),
     )?);
@@ -196,9 +218,18 @@ fn plan_synth_v1(a: &Args) -> Result<(ObjectSet, Plan)> {
         let mut v = add(&mut set, &ycb_a)?;
         let start = set.len();
         for k in 0..PROCEDURAL {
-            let fam = Family::ALL[k % Family::ALL.len()];
+            let fam = Family::SYNTH_V1[k % Family::SYNTH_V1.len()];
             set.push(Object::procedural(fam, PROCEDURAL_SEED + k as u64)?);
         }
+        v.extend(start..set.len());
+        // Extra objects never share a seed with the preset's (1000..1018) or another --seed's.
+        let extra_seed = 100_000 + 10_000 * a.seed;
+        let start = set.len();
+        set.extend(ObjectSet::procedural(
+            &families(a)?,
+            a.procedural,
+            extra_seed,
+        )?);
         v.extend(start..set.len());
         v
     };

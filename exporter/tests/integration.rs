@@ -489,7 +489,7 @@ mod scenes {
 
     #[test]
     fn placement_has_no_interpenetration() {
-        let set = ObjectSet::procedural(12, 5).unwrap();
+        let set = ObjectSet::procedural(&Family::ALL, 12, 5).unwrap();
         let cfg = config((10, 10), 4);
         let all: Vec<usize> = (0..set.len()).collect();
         for seed in 0..3 {
@@ -1499,6 +1499,37 @@ mod eval_synth {
     /// the generator), the economic label grasps score high (not 100: the ×1.2 width decode
     /// can touch neighbours, and the protocol's voxelised models differ from the label meshes),
     /// and the antipodal baseline and --views-per-scene run on the same frames.
+    /// The random-shape families (`--families`): built, labelled, and rebuilt by name for the
+    /// evaluation; an unknown family is named in the error.
+    #[test]
+    fn polytope_and_prism_objects_are_labelled_and_evaluated() {
+        let d = temp("families");
+        synth(&d, &["--procedural", "2", "--families", "polytope,prism"]);
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("dataset.json")).unwrap())
+                .unwrap();
+        let names: Vec<&str> = info["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|o| o["name"].as_str().unwrap())
+            .collect();
+        assert!(names
+            .iter()
+            .all(|n| n.starts_with("polytope_") || n.starts_with("prism_")));
+        let r = row(&eval(&d, &["--baseline", "labels"]));
+        assert_eq!(r["frames"], 2);
+        assert!(r["ap"].as_f64().unwrap() > 0.0, "{r}");
+        let o = Command::new(exe())
+            .args(["synth", "--procedural", "1", "--families", "blob", "--out"])
+            .arg(d.join("x"))
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("unknown family `blob`"));
+        std::fs::remove_dir_all(&d).ok();
+    }
+
     #[test]
     fn labels_score_high_on_a_tiny_synth_dataset() {
         let d = temp("labels");
@@ -1725,8 +1756,44 @@ mod train_synth {
         assert_eq!(t["steps"], 1);
         assert_eq!(t["init"]["steps"], 14);
         assert_eq!(t["init"]["checkpoint"], ck.to_str().unwrap());
-        std::fs::remove_dir_all(&a).ok();
-        std::fs::remove_dir_all(&b).ok();
+        // From the exported f32 file instead of a checkpoint (BatchNorms unfolded), on two
+        // --data folders (here the same one twice: 4 frames, 2 steps an epoch).
+        let c = temp("train-init-c");
+        let mut args = vec!["--epochs", "1", "--data", data().to_str().unwrap()];
+        args.extend_from_slice(&["--init", m.to_str().unwrap()]);
+        train(&c, &args);
+        let lc = losses(&c);
+        assert_eq!(lc.len(), 2);
+        assert!(
+            lc[0] < 0.7 * la[0],
+            "from the file starts at {} vs {}",
+            lc[0],
+            la[0]
+        );
+        let o = Command::new(exe())
+            .args(["export", "--int8", "--ckpt", ckb.to_str().unwrap(), "--out"])
+            .arg(b.join("m8.safetensors"))
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        let o = Command::new(exe())
+            .args([
+                "train",
+                "--quiet",
+                "--data",
+                data().to_str().unwrap(),
+                "--init",
+            ])
+            .arg(b.join("m8.safetensors"))
+            .arg("--out")
+            .arg(&c)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("start from the f32 export"));
+        for d in [a, b, c] {
+            std::fs::remove_dir_all(d).ok();
+        }
     }
 
     #[test]

@@ -193,10 +193,7 @@ impl MeshResolver {
 fn procedural(name: &str) -> Option<(Family, u64)> {
     let (fam, seed) = name.rsplit_once('_')?;
     let seed = seed.parse().ok()?;
-    Family::ALL
-        .iter()
-        .find(|f| f.name() == fam)
-        .map(|&f| (f, seed))
+    Family::parse(fam).map(|f| (f, seed))
 }
 
 /// Evenly spaced view indices: `n` of `total` (all when `n ≥ total`).
@@ -423,6 +420,10 @@ mod tests {
     fn procedural_names_parse() {
         assert_eq!(procedural("box_1000"), Some((Family::Box, 1000)));
         assert_eq!(procedural("mug_7"), Some((Family::Mug, 7)));
+        assert_eq!(
+            procedural("polytope_100003"),
+            Some((Family::Polytope, 100003))
+        );
         assert_eq!(procedural("a_lego_duplo"), None);
         assert_eq!(procedural("box_x"), None);
     }

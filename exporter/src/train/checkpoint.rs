@@ -96,6 +96,12 @@ pub fn save(path: &Path, net: &Net, opt: &Adam, meta: &Meta) -> Result<()> {
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
+/// Whether `path` is a training checkpoint (rather than, say, a model file).
+pub fn is_checkpoint(path: &Path) -> Result<bool> {
+    let f = TensorFile::open(path)?;
+    Ok(f.metadata().get("format").map(String::as_str) == Some(FORMAT))
+}
+
 /// A checkpoint's network, optimizer (at learning rate `lr`, reset by the caller per epoch) and
 /// metadata.
 pub fn load(path: &Path, lr: f64) -> Result<(Net, Adam, Meta)> {
@@ -141,4 +147,60 @@ pub fn load(path: &Path, lr: f64) -> Result<(Net, Adam, Meta)> {
         opt.v[i] = read(&format!("adam.v.{name}"), &v)?;
     }
     Ok((net, opt, meta))
+}
+
+/// Starting weights from an exported **f32** model file (`exporter export`, e.g. the shipped
+/// `models/edge.f32.safetensors`) when its checkpoint is not at hand. Each BatchNorm is
+/// unfolded ([`super::net::Bn::unfold`]): the network computes what the file computes, and the
+/// first training step gives the BatchNorms that batch's statistics.
+/// The file may differ from `cfg` in its seed count only (a run-time choice).
+pub fn init_from_model(path: &Path, cfg: &ArchConfig) -> Result<(Net, InitFrom)> {
+    use econgrasp_runtime::kernels::Weights;
+    use econgrasp_runtime::model_format::{LayerKind, Model, Quantization};
+    let model = Model::load(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    ensure!(
+        model.quantization() == Quantization::F32,
+        "{}: is {}; start from the f32 export (int8 weights are rounded)",
+        path.display(),
+        model.quantization().as_str()
+    );
+    let mut arch = model.arch().clone();
+    arch.num_seeds = cfg.num_seeds;
+    ensure!(
+        arch == *cfg,
+        "{}: the model is of preset `{}`, whose architecture is not this run's",
+        path.display(),
+        model.preset()
+    );
+    let net = Net::new(cfg, 0)?;
+    let dev = Device::Cpu;
+    for l in net.layers() {
+        let (w, b) = model
+            .read_layer(&l.spec)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let Weights::F32(w) = w else {
+            bail!("{}: layer {} is not f32", path.display(), l.spec.name)
+        };
+        l.weight
+            .set(&Tensor::from_vec(w, l.spec.weight_shape(), &dev)?)?;
+        let c = b.len();
+        match (&l.bn, &l.bias) {
+            (Some(bn), own) if l.spec.kind != LayerKind::LayerNorm => {
+                if let Some(own) = own {
+                    own.set(&Tensor::zeros(c, candle_core::DType::F32, &dev)?)?;
+                }
+                bn.unfold(b)?;
+            }
+            (_, Some(own)) => own.set(&Tensor::from_vec(b, c, &dev)?)?,
+            (_, None) => bail!("layer {} has neither BatchNorm nor bias", l.spec.name),
+        }
+    }
+    let training = model.config().training.clone().unwrap_or_default();
+    let init = InitFrom {
+        checkpoint: path.display().to_string(),
+        steps: training["steps"].as_u64().unwrap_or(0),
+        data: training["data"].as_str().unwrap_or("").to_string(),
+        train_seconds: training["train_seconds"].as_f64().unwrap_or(0.0),
+    };
+    Ok((net, init))
 }

@@ -25,9 +25,10 @@ use std::time::{Duration, Instant};
 
 #[derive(clap::Args, Clone)]
 pub struct Args {
-    /// Dataset folder written by `exporter synth`.
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Dataset folder written by `exporter synth`; repeatable: the split's frames of every
+    /// folder are trained on together.
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Network preset.
     #[arg(long, value_enum, default_value = "edge")]
     pub preset: Preset,
@@ -43,9 +44,10 @@ pub struct Args {
     /// Continue from the run folder's last checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// Start from this checkpoint's weights and BatchNorm statistics (fine-tuning, e.g. on your
-    /// own objects): the optimizer, the schedule and the step count start afresh.
-    #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
+    /// Start from this checkpoint's weights and BatchNorm statistics, or from an f32 model file
+    /// (`exporter export`, e.g. models/edge.f32.safetensors), for fine-tuning, e.g. on your own
+    /// objects: the optimizer, the schedule and the step count start afresh.
+    #[arg(long, value_name = "CKPT|MODEL", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Seed of the initialisation and of every random draw.
     #[arg(long, default_value_t = 0)]
@@ -106,27 +108,36 @@ pub struct RunSummary {
 /// (scene index, frame index) of every training frame.
 pub type FrameList = Vec<(usize, usize)>;
 
-/// The scenes of a split, and every (scene, frame) pair of it.
+/// The scenes of a split in every dataset folder, and every (scene, frame) pair of them.
 pub fn load_split(
-    data: &Path,
+    data: &[PathBuf],
     split: &str,
     max_frames: Option<usize>,
 ) -> Result<(Vec<SceneRecord>, FrameList)> {
     let mut scenes = Vec::new();
     let mut frames = Vec::new();
-    for id in split_scenes(data, split)? {
-        let rec = read_scene(data, id).with_context(|| format!("scene {id}"))?;
-        let si = scenes.len();
-        frames.extend((0..rec.frames.len()).map(|f| (si, f)));
-        scenes.push(rec);
+    for dir in data {
+        for id in split_scenes(dir, split)? {
+            let rec =
+                read_scene(dir, id).with_context(|| format!("{}: scene {id}", dir.display()))?;
+            let si = scenes.len();
+            frames.extend((0..rec.frames.len()).map(|f| (si, f)));
+            scenes.push(rec);
+        }
     }
     if let Some(m) = max_frames {
         frames.truncate(m);
     }
     if frames.is_empty() {
-        bail!("{}: split `{split}` has no frames", data.display());
+        bail!("{}: split `{split}` has no frames", data_label(data));
     }
     Ok((scenes, frames))
+}
+
+/// The dataset folders as one string (logs, checkpoints).
+fn data_label(data: &[PathBuf]) -> String {
+    let v: Vec<String> = data.iter().map(|d| d.display().to_string()).collect();
+    v.join(",")
 }
 
 /// Every op of a step allocates its output and the step frees them all; glibc would return
@@ -174,6 +185,10 @@ pub fn run(a: Args) -> Result<RunSummary> {
             eprintln!("no checkpoint in {}: starting afresh", a.out.display());
         }
         let (net, init) = match &a.init {
+            Some(path) if !checkpoint::is_checkpoint(path)? => {
+                let (net, init) = checkpoint::init_from_model(path, &cfg)?;
+                (net, Some(init))
+            }
             Some(path) => {
                 let (net, _, from) = checkpoint::load(path, a.lr)?;
                 if from.arch != cfg {
@@ -202,7 +217,7 @@ pub fn run(a: Args) -> Result<RunSummary> {
             batch: a.batch,
             epochs: a.epochs,
             frames: frames.len(),
-            data: a.data.display().to_string(),
+            data: data_label(&a.data),
             train_seconds: 0.0,
             init,
         };

@@ -38,6 +38,8 @@ pub struct Bn {
     pub gamma: Var,
     pub beta: Var,
     pub stats: RefCell<BnStats>,
+    /// A folded bias waiting for its first train-mode batch ([`Bn::unfold`]).
+    unfold_pending: RefCell<Option<Vec<f32>>>,
 }
 
 impl Bn {
@@ -50,7 +52,26 @@ impl Bn {
                 mean: vec![0.0; c],
                 var: vec![1.0; c],
             }),
+            unfold_pending: RefCell::new(None),
         })
+    }
+
+    /// Turns this BatchNorm into the folded bias `b` of an exported model: at once exact in eval
+    /// mode (γ = 1, β = b, statistics 0 and 1 − ε), and on the first train-mode batch γ, β and
+    /// the statistics are set from that batch's statistics (m, v) so that the layer still
+    /// computes `z + b` there: γ = √(v + ε), β = m + b. Training then goes on from the export.
+    pub fn unfold(&self, b: Vec<f32>) -> Result<()> {
+        let c = b.len();
+        self.gamma
+            .set(&Tensor::ones(c, DType::F32, &Device::Cpu)?)?;
+        self.beta
+            .set(&Tensor::from_vec(b.clone(), c, &Device::Cpu)?)?;
+        *self.stats.borrow_mut() = BnStats {
+            mean: vec![0.0; c],
+            var: vec![(1.0 - BN_EPS) as f32; c],
+        };
+        *self.unfold_pending.borrow_mut() = Some(b);
+        Ok(())
     }
 
     /// Train mode normalises with the batch's statistics (biased variance) and moves the running
@@ -59,7 +80,27 @@ impl Bn {
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let x = x.contiguous()?;
         let n = x.dim(0)?;
-        let (mean, var, batch_stats) = if train && n > 1 {
+        let pending = if train && n > 1 {
+            self.unfold_pending.borrow_mut().take()
+        } else {
+            None
+        };
+        let (mean, var, batch_stats) = if let Some(b) = pending {
+            let (m, v) = tensor_batch_stats(&x)?;
+            let gamma: Vec<f32> = v
+                .iter()
+                .map(|&v| (v as f64 + BN_EPS).sqrt() as f32)
+                .collect();
+            let beta: Vec<f32> = m.iter().zip(&b).map(|(m, b)| m + b).collect();
+            let c = m.len();
+            self.gamma.set(&Tensor::from_vec(gamma, c, &Device::Cpu)?)?;
+            self.beta.set(&Tensor::from_vec(beta, c, &Device::Cpu)?)?;
+            *self.stats.borrow_mut() = BnStats {
+                mean: m.clone(),
+                var: v.clone(),
+            };
+            (m, v, true)
+        } else if train && n > 1 {
             let (m, v) = tensor_batch_stats(&x)?;
             let mut s = self.stats.borrow_mut();
             let unbias = n as f32 / (n as f32 - 1.0);

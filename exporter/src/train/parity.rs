@@ -5,7 +5,7 @@
 #[cfg(test)]
 mod tests {
     use crate::export::write_net;
-    use crate::train::batch::{Sample, Voxelizing};
+    use crate::train::batch::{Sample, Voxelized, Voxelizing};
     use crate::train::net::tests::rand_tensor;
     use crate::train::net::Net;
     use crate::train::step::heads_eval;
@@ -54,11 +54,11 @@ mod tests {
         assert!(worst <= tol, "{what}: max |diff| {worst} > {tol}");
     }
 
-    #[test]
-    fn exported_f32_model_runs_like_the_candle_model() {
+    /// An edge network with non-trivial BatchNorm statistics and affine terms (so folding is
+    /// tested), the test cloud and its voxelization.
+    fn net_and_scene() -> (ArchConfig, Net, Vec<[f32; 3]>, Voxelized) {
         let cfg = ArchConfig::edge();
         let net = Net::new(&cfg, 11).unwrap();
-        // Non-trivial BatchNorm statistics and affine terms, so folding is tested.
         let mut rng = SplitMix64::new(3);
         for (_, bn) in net.batch_norms() {
             let c = bn.stats.borrow().mean.len();
@@ -84,20 +84,76 @@ mod tests {
         let vox = Voxelizing::new(&cfg)
             .run(std::slice::from_ref(&sample))
             .unwrap();
-        let stages = net.backbone(&vox.maps, false).unwrap();
+        (cfg, net, points, vox)
+    }
 
-        let dir = std::env::temp_dir().join(format!("econgrasp-parity-{}", std::process::id()));
+    fn export_f32(net: &Net, tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+        let dir = std::env::temp_dir().join(format!("econgrasp-{tag}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("edge.f32.safetensors");
         write_net(
             &path,
-            &net,
+            net,
             "edge",
             Quantization::F32,
-            serde_json::json!({}),
+            serde_json::json!({"steps": 7}),
             "test",
         )
         .unwrap();
+        (dir, path)
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    /// Starting from an exported f32 file (`train --init MODEL`): the unfolded network computes
+    /// what the file computes in eval mode, and its first train-mode forward, which sets the
+    /// BatchNorms from that batch, computes the same too.
+    #[test]
+    fn a_network_started_from_an_exported_file_computes_what_it_computes() {
+        let (cfg, net, _, vox) = net_and_scene();
+        let want = net.backbone(&vox.maps, false).unwrap();
+        let (dir, path) = export_f32(&net, "unfold");
+        let (again, from) = crate::train::checkpoint::init_from_model(&path, &cfg).unwrap();
+        assert_eq!(from.steps, 7);
+        let eval = again.backbone(&vox.maps, false).unwrap();
+        let train = again.backbone(&vox.maps, true).unwrap();
+        let after = again.backbone(&vox.maps, false).unwrap();
+        for (s, w) in want.iter().enumerate() {
+            let w = values(w);
+            assert_close(&values(&eval[s]), &w, &format!("eval, stage {s}"));
+            assert_close(
+                &values(&train[s]),
+                &w,
+                &format!("first train forward, stage {s}"),
+            );
+            assert_close(&values(&after[s]), &w, &format!("eval after it, stage {s}"));
+        }
+        // An int8 file is refused: its weights are rounded.
+        let int8 = dir.join("edge.int8.safetensors");
+        write_net(
+            &int8,
+            &net,
+            "edge",
+            Quantization::Int8PerChannel,
+            serde_json::json!({}),
+            "t",
+        )
+        .unwrap();
+        let err = crate::train::checkpoint::init_from_model(&int8, &cfg)
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("f32 export"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn exported_f32_model_runs_like_the_candle_model() {
+        let (cfg, net, points, vox) = net_and_scene();
+        let stages = net.backbone(&vox.maps, false).unwrap();
+
+        let (dir, path) = export_f32(&net, "parity");
         let model = Model::load(&path).unwrap();
         let backbone = Backbone::new(&cfg, &mut &model).unwrap();
         let mut bws = BackboneWorkspace::new(&cfg, cfg.num_points);
