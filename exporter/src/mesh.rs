@@ -423,18 +423,6 @@ pub enum Family {
 }
 
 impl Family {
-    /// The families of synth-v1's procedural training objects (fixed: the preset depends on it).
-    pub const SYNTH_V1: [Family; 9] = [
-        Family::Box,
-        Family::Cylinder,
-        Family::Ellipsoid,
-        Family::Cone,
-        Family::Capsule,
-        Family::Torus,
-        Family::Mug,
-        Family::Bottle,
-        Family::Bowl,
-    ];
     pub const ALL: [Family; 11] = [
         Family::Box,
         Family::Cylinder,
@@ -448,6 +436,9 @@ impl Family {
         Family::Polytope,
         Family::Prism,
     ];
+    /// The families of synth-v1's procedural training objects: the first nine, in this order
+    /// (fixed: the preset depends on it).
+    pub const SYNTH_V1: &[Family] = Family::ALL.split_at(9).0;
 
     pub fn parse(name: &str) -> Option<Family> {
         Family::ALL.into_iter().find(|f| f.name() == name)

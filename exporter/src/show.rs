@@ -167,7 +167,7 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(seed) = a.demo_seed {
         let set = match &a.objects {
             Some(dir) => crate::mesh::ObjectSet::load_dir(dir)?,
-            None => crate::mesh::ObjectSet::procedural(&crate::mesh::Family::SYNTH_V1, 9, seed)?,
+            None => crate::mesh::ObjectSet::procedural(crate::mesh::Family::SYNTH_V1, 9, seed)?,
         };
         let cfg = SceneConfig {
             num_objects: (5, 8),

@@ -489,7 +489,7 @@ mod scenes {
 
     #[test]
     fn placement_has_no_interpenetration() {
-        let set = ObjectSet::procedural(&Family::SYNTH_V1, 12, 5).unwrap();
+        let set = ObjectSet::procedural(Family::SYNTH_V1, 12, 5).unwrap();
         let cfg = config((10, 10), 4);
         let all: Vec<usize> = (0..set.len()).collect();
         for seed in 0..3 {
@@ -539,7 +539,7 @@ mod scenes {
 
     #[test]
     fn same_seed_same_bytes() {
-        let set = ObjectSet::procedural(&Family::SYNTH_V1, 9, 1).unwrap();
+        let set = ObjectSet::procedural(Family::SYNTH_V1, 9, 1).unwrap();
         let cfg = SceneConfig {
             intrinsics: Intrinsics::REALSENSE.downscaled(4),
             ..config((4, 6), 3)
@@ -563,7 +563,7 @@ mod scenes {
     /// poses map object points to where the renderer sees them.
     #[test]
     fn graspnet_pose_conventions() {
-        let set = ObjectSet::procedural(&Family::SYNTH_V1, 3, 2).unwrap();
+        let set = ObjectSet::procedural(Family::SYNTH_V1, 3, 2).unwrap();
         let cfg = config((3, 3), 5);
         let s = Scene::generate(&set, &[0, 1, 2], &cfg, 3).unwrap();
         let rel = s.camera_poses_wrt_cam0();
@@ -603,7 +603,7 @@ mod scenes {
     fn show_draws_a_graspnet_layout_frame() {
         use econgrasp_exporter::graspnet as gn;
         use econgrasp_exporter::labels::{DenseLabels, GRASPS_PER_POINT};
-        let set = ObjectSet::procedural(&Family::SYNTH_V1, 3, 4).unwrap();
+        let set = ObjectSet::procedural(Family::SYNTH_V1, 3, 4).unwrap();
         let cfg = SceneConfig {
             intrinsics: Intrinsics::KINECT.downscaled(4),
             ..config((3, 3), 2)

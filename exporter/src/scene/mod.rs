@@ -12,7 +12,7 @@
 //! ```no_run
 //! # use econgrasp_exporter::{mesh::{Family, ObjectSet}, scene::*};
 //! # fn f() -> anyhow::Result<()> {
-//! let set = ObjectSet::procedural(&Family::SYNTH_V1, 9, 0)?;
+//! let set = ObjectSet::procedural(Family::SYNTH_V1, 9, 0)?;
 //! let cfg = SceneConfig { intrinsics: Intrinsics::KINECT.downscaled(2), ..Default::default() };
 //! let scene = Scene::generate(&set, &(0..set.len()).collect::<Vec<_>>(), &cfg, 42)?;
 //! let frame = scene.frame(&set, 0, &NoiseModel::kinect());
