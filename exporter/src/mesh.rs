@@ -913,8 +913,7 @@ impl ObjectSet {
         Self::load_files(&Self::mesh_files(dir, None)?)
     }
 
-    /// `count` procedural objects cycling through the families, object k seeded by `seed + k`.
-    /// `count` procedural objects cycling through `families`, seeds `seed, seed + 1, …`.
+    /// `count` procedural objects cycling through `families`, object k seeded by `seed + k`.
     pub fn procedural(families: &[Family], count: usize, seed: u64) -> Result<ObjectSet> {
         ensure!(
             count == 0 || !families.is_empty(),

@@ -1452,6 +1452,13 @@ mod eval_synth {
         env!("CARGO_BIN_EXE_exporter")
     }
 
+    /// Runs the exporter with `args`, asserts that it fails, and returns its stderr.
+    pub(super) fn refused<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
+        let o = Command::new(exe()).args(args).output().unwrap();
+        assert!(!o.status.success(), "{:?} succeeded", o);
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    }
+
     pub(super) fn temp(tag: &str) -> PathBuf {
         let d =
             std::env::temp_dir().join(format!("econgrasp-evalsynth-{tag}-{}", std::process::id()));
@@ -1520,13 +1527,17 @@ mod eval_synth {
         let r = row(&eval(&d, &["--baseline", "labels"]));
         assert_eq!(r["frames"], 2);
         assert!(r["ap"].as_f64().unwrap() > 0.0, "{r}");
-        let o = Command::new(exe())
-            .args(["synth", "--procedural", "1", "--families", "blob", "--out"])
-            .arg(d.join("x"))
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        assert!(String::from_utf8_lossy(&o.stderr).contains("unknown family `blob`"));
+        let x = d.join("x");
+        let e = refused(&[
+            "synth",
+            "--procedural",
+            "1",
+            "--families",
+            "blob",
+            "--out",
+            x.to_str().unwrap(),
+        ]);
+        assert!(e.contains("unknown family `blob`"), "{e}");
         std::fs::remove_dir_all(&d).ok();
     }
 
@@ -1611,7 +1622,7 @@ mod eval_synth {
 /// stopped and resumed run ends where an uninterrupted one ends, and the exported files load in
 /// the runtime and detect.
 mod train_synth {
-    use super::eval_synth::{exe, synth, temp};
+    use super::eval_synth::{exe, refused, synth, temp};
     use econgrasp_exporter::dataset::TensorFile;
     use econgrasp_runtime::engine::{Capacities, DetectOptions, Engine};
     use econgrasp_runtime::model_format::Model;
@@ -1701,17 +1712,20 @@ mod train_synth {
             );
         }
         // A checkpoint of another run is refused on resume.
-        let o = Command::new(exe())
-            .args([
-                "train", "--quiet", "--batch", "2", "--seed", "9", "--resume", "--data",
-            ])
-            .arg(data())
-            .arg("--out")
-            .arg(&a)
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        assert!(String::from_utf8_lossy(&o.stderr).contains("another run"));
+        let e = refused(&[
+            "train",
+            "--quiet",
+            "--batch",
+            "2",
+            "--seed",
+            "9",
+            "--resume",
+            "--data",
+            data().to_str().unwrap(),
+            "--out",
+            a.to_str().unwrap(),
+        ]);
+        assert!(e.contains("another run"), "{e}");
         std::fs::remove_dir_all(&a).ok();
         std::fs::remove_dir_all(&b).ok();
     }
@@ -1770,27 +1784,20 @@ mod train_synth {
             lc[0],
             la[0]
         );
-        let o = Command::new(exe())
-            .args(["export", "--int8", "--ckpt", ckb.to_str().unwrap(), "--out"])
-            .arg(b.join("m8.safetensors"))
-            .output()
-            .unwrap();
-        assert!(o.status.success());
-        let o = Command::new(exe())
-            .args([
-                "train",
-                "--quiet",
-                "--data",
-                data().to_str().unwrap(),
-                "--init",
-            ])
-            .arg(b.join("m8.safetensors"))
-            .arg("--out")
-            .arg(&c)
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        assert!(String::from_utf8_lossy(&o.stderr).contains("start from the f32 export"));
+        let m8 = b.join("m8.safetensors");
+        let (ckb_s, m8_s) = (ckb.to_str().unwrap(), m8.to_str().unwrap());
+        run(&["export", "--int8", "--ckpt", ckb_s, "--out", m8_s]);
+        let e = refused(&[
+            "train",
+            "--quiet",
+            "--data",
+            data().to_str().unwrap(),
+            "--init",
+            m8_s,
+            "--out",
+            c.to_str().unwrap(),
+        ]);
+        assert!(e.contains("start from the f32 export"), "{e}");
         for d in [a, b, c] {
             std::fs::remove_dir_all(d).ok();
         }
@@ -1838,22 +1845,18 @@ mod train_synth {
         assert_eq!(arch.num_seeds, 64);
         arch.num_seeds = econgrasp_runtime::model_format::ArchConfig::edge().num_seeds;
         assert_eq!(arch, econgrasp_runtime::model_format::ArchConfig::edge());
-        let o = Command::new(exe())
-            .args(["export", "--ckpt", ck_s, "--out", s64_s, "--seeds", "0"])
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        assert!(String::from_utf8_lossy(&o.stderr).contains("--seeds 0: must be in 1..=10000"));
+        let e = refused(&["export", "--ckpt", ck_s, "--out", s64_s, "--seeds", "0"]);
+        assert!(e.contains("--seeds 0: must be in 1..=10000"), "{e}");
         // A file that is not a checkpoint is refused with the reason.
-        let o = Command::new(exe())
-            .args(["export", "--ckpt"])
-            .arg(r.join("m.f32.safetensors"))
-            .arg("--out")
-            .arg(r.join("x.safetensors"))
-            .output()
-            .unwrap();
-        assert!(!o.status.success());
-        assert!(String::from_utf8_lossy(&o.stderr).contains("not an econgrasp training checkpoint"));
+        let (f32_s, x) = (r.join("m.f32.safetensors"), r.join("x.safetensors"));
+        let e = refused(&[
+            "export",
+            "--ckpt",
+            f32_s.to_str().unwrap(),
+            "--out",
+            x.to_str().unwrap(),
+        ]);
+        assert!(e.contains("not an econgrasp training checkpoint"), "{e}");
         std::fs::remove_dir_all(&r).ok();
     }
 }

@@ -157,7 +157,7 @@ pub fn load(path: &Path, lr: f64) -> Result<(Net, Adam, Meta)> {
 pub fn init_from_model(path: &Path, cfg: &ArchConfig) -> Result<(Net, InitFrom)> {
     use econgrasp_runtime::kernels::Weights;
     use econgrasp_runtime::model_format::{LayerKind, Model, Quantization};
-    let model = Model::load(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let model = Model::load(path).with_context(|| format!("loading {}", path.display()))?;
     ensure!(
         model.quantization() == Quantization::F32,
         "{}: is {}; start from the f32 export (int8 weights are rounded)",
@@ -177,7 +177,7 @@ pub fn init_from_model(path: &Path, cfg: &ArchConfig) -> Result<(Net, InitFrom)>
     for l in net.layers() {
         let (w, b) = model
             .read_layer(&l.spec)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            .with_context(|| format!("reading {}", path.display()))?;
         let Weights::F32(w) = w else {
             bail!("{}: layer {} is not f32", path.display(), l.spec.name)
         };
